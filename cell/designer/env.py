@@ -1,0 +1,142 @@
+"""The paper's design MDP (FACTS §1.5-1.8) over the twin, with the teleport low level.
+
+Action: (id_class, jy, jz, jt), integers. id_class 0 is the no-op, k >= 1 moves the block
+in token slot k-1; jy, jz, jt are bins 0..63 mapped to a = j/63*2-1 and then
+y = 0.6 + 0.6 a_y, z = 0.2 + 0.1 a_z, theta = pi/2 a_t about world x (x is fixed at 1.3).
+Reward 0.1 on every step that ends with a standing bridge; horizon 30, the last step is
+marked `truncated` so the learner bootstraps it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..scene import CLIFF_X, MAX_BLOCKS, SLOTS, SLOT_Z, Scene
+from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World
+from ..tasks import TaskConfig, sample_task
+from .observation import in_reach, observe_arrays
+
+N_BINS = 64
+HORIZON = 30
+REWARD = 0.1
+Y_CENTRE, Y_SCALE = 0.6, 0.6
+Z_CENTRE, Z_SCALE = 0.2, 0.1
+THETA_SCALE = math.pi / 2
+
+
+def bin_to_unit(j) -> float:
+    return j / (N_BINS - 1) * 2.0 - 1.0
+
+
+def unit_to_bin(a) -> int:
+    return int(np.clip(round((a + 1.0) / 2.0 * (N_BINS - 1)), 0, N_BINS - 1))
+
+
+@dataclass(frozen=True)
+class Placement:
+    """A decoded instruction: move block `index` to (CLIFF_X, y, z) rotated theta about x."""
+    index: int
+    y: float
+    z: float
+    theta: float
+
+    @property
+    def pos(self):
+        return (CLIFF_X, self.y, self.z)
+
+    @property
+    def quat(self):
+        return (math.sin(self.theta / 2), 0.0, 0.0, math.cos(self.theta / 2))
+
+
+def decode(action) -> Placement | None:
+    """None for a no-op."""
+    k, jy, jz, jt = (int(a) for a in action)
+    if k == 0:
+        return None
+    return Placement(k - 1, Y_CENTRE + Y_SCALE * bin_to_unit(jy), Z_CENTRE + Z_SCALE * bin_to_unit(jz),
+                     THETA_SCALE * bin_to_unit(jt))
+
+
+def encode(index: int, y: float, z: float, theta: float) -> tuple:
+    return (index + 1, unit_to_bin((y - Y_CENTRE) / Y_SCALE), unit_to_bin((z - Z_CENTRE) / Z_SCALE),
+            unit_to_bin(theta / THETA_SCALE))
+
+
+class DesignEnv:
+    """One episode at a time; `reset(state=None)` draws from rho_0 or restores a state."""
+
+    def __init__(self, cfg: TaskConfig | None = None, profile: Profile = FAST, seed: int = 0,
+                 max_blocks: int = MAX_BLOCKS, world: World | None = None):
+        self.cfg = cfg or TaskConfig()
+        self.rng = np.random.default_rng(seed)
+        self.max_blocks = max_blocks
+        self.world = world or World(profile=profile, seed=int(self.rng.integers(2 ** 31)))
+        self.t = 0
+        self.n = 0
+        self.restarted = False
+
+    # -- episode -------------------------------------------------------------------------------
+    def reset(self, state: np.ndarray | None = None, scene: Scene | None = None) -> np.ndarray:
+        if state is not None:
+            self.world.set_state(state, redraw_restitution=True)
+            self.restarted = True
+        else:
+            self.world.load_scene(scene if scene is not None else sample_task(self.rng, self.cfg))
+            self.restarted = False
+        self.n = len(self.world.blocks)
+        self.t = 0
+        return self.observe()
+
+    def step(self, action):
+        """-> obs, reward, truncated, info (success, substeps, moved, out_of_reach)."""
+        pl = decode(action)
+        substeps, oor = 0, False
+        if pl is not None and pl.index < self.n:
+            w = self.world
+            if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
+                w.teleport(pl.index, pl.pos, pl.quat)
+            else:  # out of reach: the block goes back to its own slot
+                sx, sy = SLOTS[pl.index]
+                w.teleport(pl.index, (sx, sy, SLOT_Z), (0, 0, 0, 1))
+                oor = True
+            substeps = w.settle()
+        heights, counts = self.world.skyline()
+        success = bool(counts.all())
+        self.t += 1
+        truncated = self.t >= HORIZON
+        info = dict(success=success, substeps=substeps, moved=pl is not None, out_of_reach=oor,
+                    skyline=pad_skyline(heights), n=self.n, restarted=self.restarted)
+        return self.observe(), REWARD * success, truncated, info
+
+    # -- views ---------------------------------------------------------------------------------
+    def faces(self):
+        w = self.world
+        lo = w.p.getBasePositionAndOrientation(w.cliffs[0])[0][1] + w.cliff_half[0][1]
+        hi = w.p.getBasePositionAndOrientation(w.cliffs[1])[0][1] - w.cliff_half[1][1]
+        return lo, hi
+
+    def observe(self) -> np.ndarray:
+        w = self.world
+        pos, quat, lin, ang = [], [], [], []
+        for body in w.blocks:
+            a, b = w.p.getBasePositionAndOrientation(body)
+            c, d = w.p.getBaseVelocity(body)
+            pos.append(a), quat.append(b), lin.append(c), ang.append(d)
+        cliffs = [w.p.getBasePositionAndOrientation(c)[0] for c in w.cliffs]
+        return observe_arrays(pos, quat, lin, ang, w.lengths, cliffs, w.cliff_half, self.max_blocks)
+
+    def get_state(self) -> np.ndarray:
+        return self.world.get_state()
+
+    def scene(self) -> Scene:
+        return self.world.read_scene()
+
+
+def pad_skyline(heights) -> np.ndarray:
+    out = np.ones(SKYLINE_LEN, np.float32)
+    k = min(len(heights), SKYLINE_LEN)
+    out[:k] = heights[:k]
+    return out

@@ -1,0 +1,62 @@
+"""Evaluation (FACTS §8): argmax actions, no restarts, seeds disjoint from training's.
+
+Training env k draws from SeedSequence([seed, k]); evaluation re-seeds env k with
+SeedSequence([EVAL_SEED_BASE + seed, k]), a different stream for any training seed < 10^6.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..tasks import TaskConfig
+from .env import HORIZON
+
+EVAL_SEED_BASE = 10 ** 6
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple:
+    """95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, keep_final: bool = False) -> dict:
+    """Run `episodes` evaluation episodes on the vectorised envs with argmax actions."""
+    venv.set_cfg(cfg)
+    venv.seed(EVAL_SEED_BASE + seed)
+    results, finals = [], []
+    while len(results) < episodes:
+        obs, states, ns, _ = venv.reset()
+        succ = np.zeros(len(ns), bool)
+        for _ in range(HORIZON):
+            with torch.no_grad():
+                a, _, _ = model.act(torch.as_tensor(obs), deterministic=True)
+            obs, _, _, infos, states = venv.step(a.numpy())
+            succ = np.array([i["success"] for i in infos])
+        for e in range(len(ns)):
+            if len(results) < episodes:
+                results.append((int(ns[e]), bool(succ[e])))
+                if keep_final:
+                    finals.append(states[e])
+    return summarise(results, finals if keep_final else None)
+
+
+def summarise(results, finals=None) -> dict:
+    k = sum(s for _, s in results)
+    n = len(results)
+    per_n = {}
+    for nb in sorted({x for x, _ in results}):
+        sub = [s for x, s in results if x == nb]
+        per_n[str(nb)] = dict(success_rate=sum(sub) / len(sub), episodes=len(sub),
+                              ci95=list(wilson(sum(sub), len(sub))))
+    out = dict(success_rate=k / max(n, 1), ci95=list(wilson(k, n)), episodes=n, per_n=per_n)
+    if finals is not None:
+        out["final_states"] = finals
+    return out

@@ -1,0 +1,411 @@
+"""Phasic Policy Gradient with Prioritized Memory Resets and inverse dynamics (FACTS §3-§6).
+
+Read top to bottom: the configuration, then `Trainer.iteration()` — rollout (with PMR
+restarts), GAE with bootstrapped time limits, the policy phase, the auxiliary (value) phase
+with the inverse-dynamics loss, the PMR hook (insert, recompute, dispatch), the curriculum.
+
+Scaling to a small machine keeps the algorithm's meaning: every iteration is E envs x S
+steps (S a multiple of the 30-step horizon, so iterations start on episode boundaries and a
+checkpoint needs no env state); minibatches keep the reference's 2048 samples, so gradient
+steps per sample (10 epochs) are the reference's; the PMR dispatch (1920 of 65,536) scales
+with the batch.
+"""
+from __future__ import annotations
+
+import collections
+import copy
+import csv
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from ..tasks import TaskConfig, hard_range
+from .env import HORIZON
+from .pmr import PMRStore
+from .policy import ActorCritic, InverseDynamics, PolicyConfig
+from .vec_env import VecEnv
+
+
+@dataclass
+class TrainConfig:
+    total_steps: int = 20_000_000
+    n_envs: int = 64
+    n_workers: int = 0                   # 0: all cores
+    steps_per_iter: int = 120            # per env; a multiple of the horizon
+    gamma: float = 0.97
+    lam: float = 0.95
+    lr: float = 2.5e-4
+    adam_eps: float = 1e-5
+    clip: float = 0.2
+    ent_coef: float = 0.01
+    max_grad_norm: float = 0.5
+    epochs: int = 10
+    aux_epochs: int = 10
+    minibatch: int = 2048
+    vf_coef: float = 0.25
+    clone_coef: float = 1.0
+    aux_coef: float = 0.1                # inverse dynamics; 0 disables (ablation)
+    pmr: str = "td"                      # td | uniform | aux | none (ablation)
+    restart_rate: float = 0.5
+    pmr_capacity: int = 100_000
+    pmr_top_fraction: float = 0.1
+    dispatch_fraction: float = 1920 / 65536
+    n_choices: tuple = (3, 5, 7)
+    curriculum: bool = True
+    profile: str = "fast"
+    eval_every: int = 10                 # iterations; 0 disables
+    eval_episodes: int = 64              # per N
+    checkpoint_every_s: float = 300.0
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0
+    policy: dict = field(default_factory=lambda: PolicyConfig().to_dict())
+
+    @property
+    def batch(self) -> int:
+        return self.n_envs * self.steps_per_iter
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_dir: Path, init_policy: ActorCritic | None = None,
+                 init_aux: InverseDynamics | None = None):
+        if cfg.steps_per_iter % HORIZON:
+            raise ValueError(f"steps_per_iter must be a multiple of {HORIZON}")
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.device = torch.device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.rng = np.random.default_rng([cfg.seed, 7])
+        pcfg = PolicyConfig.from_dict(cfg.policy)
+        self.model = (init_policy or ActorCritic(pcfg)).to(self.device)
+        self.aux = (init_aux or InverseDynamics(pcfg)).to(self.device)
+        params = list(self.model.parameters()) + list(self.aux.parameters())
+        # two optimisers over all parameters, one per phase (FACTS §3)
+        self.opt_pi = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
+        self.opt_aux = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
+        self.store = PMRStore(cfg.pmr_capacity, mode=cfg.pmr, seed=cfg.seed,
+                              aux_error_fn=self._aux_error if cfg.pmr == "aux" else None)
+        self.hard_ratio = {n: 0.01 for n in cfg.n_choices}
+        self.recent = {n: collections.deque(maxlen=100) for n in cfg.n_choices}
+        self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
+        self.iter = 0
+        self.env_steps = 0
+        self.train_seconds = 0.0
+        self.best = -1.0
+        self.history: list[dict] = []
+        self.venv: VecEnv | None = None
+
+    # -- the environment ------------------------------------------------------------------------
+    def open_envs(self):
+        cfg = self.cfg
+        self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed)
+
+    def _task_cfg(self) -> TaskConfig:
+        return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio))
+
+    def close(self):
+        if self.venv:
+            self.venv.close()
+            self.venv = None
+
+    def _values(self, obs) -> np.ndarray:
+        with torch.no_grad():
+            return self.model.value(torch.as_tensor(obs, device=self.device)).cpu().numpy()
+
+    def _aux_error(self, obs, next_obs, actions, oor) -> np.ndarray:
+        """Per-item inverse-dynamics loss: the 'aux error' PMR priority (ablation)."""
+        with torch.no_grad():
+            o = torch.as_tensor(obs, device=self.device)
+            o1 = torch.as_tensor(next_obs, device=self.device)
+            f0, m0 = self.model(o)
+            f1, _ = self.model(o1)
+            return np.array([self.aux.loss(f0[i:i + 1], f1[i:i + 1], m0[i:i + 1],
+                                           torch.as_tensor(actions[i:i + 1], dtype=torch.long),
+                                           torch.as_tensor(oor[i:i + 1])).item() for i in range(len(o))])
+
+    # -- one iteration ---------------------------------------------------------------------------
+    def iteration(self) -> dict:
+        cfg, t_start = self.cfg, time.perf_counter()
+        roll = self.rollout()
+        t_roll = time.perf_counter() - t_start
+        adv, ret = self.gae(roll)
+        stats = self.policy_phase(roll, adv)
+        stats.update(self.aux_phase(roll, ret))
+        stats.update(self.pmr_hook(roll))
+        if cfg.curriculum:
+            self.update_curriculum()
+        self.iter += 1
+        self.env_steps += cfg.batch
+        dt = time.perf_counter() - t_start
+        self.train_seconds += dt
+        stats.update(iteration=self.iter, env_steps=self.env_steps, seconds=dt, rollout_seconds=t_roll,
+                     steps_per_s=cfg.batch / dt, rollout_steps_per_s=cfg.batch / max(t_roll, 1e-9),
+                     **{f"hard_ratio_{n}": r for n, r in self.hard_ratio.items()})
+        return stats
+
+    # -- rollout -----------------------------------------------------------------------------
+    def rollout(self) -> dict:
+        cfg, E, S = self.cfg, self.cfg.n_envs, self.cfg.steps_per_iter
+        T, D = self.model.cfg.n_tokens, self.model.cfg.token_dim
+        buf = dict(obs=np.zeros((S, E, T, D), np.float32), next_obs=np.zeros((S, E, T, D), np.float32),
+                   act=np.zeros((S, E, 4), np.int64), logp=np.zeros((S, E), np.float32),
+                   val=np.zeros((S, E), np.float32), rew=np.zeros((S, E), np.float32),
+                   done=np.zeros((S, E), np.float32), oor=np.zeros((S, E), bool),
+                   succ_t=np.zeros((S, E), bool), succ=np.zeros((S, E), bool),
+                   sky=np.zeros((S, E, 38), np.float32), gap=np.zeros((S, E), np.float32),
+                   n=np.zeros((S, E), np.int16), restarted=np.zeros((S, E), bool))
+        states = [[None] * E for _ in range(S)]
+        self.venv.set_hard_ratio(self.hard_ratio)
+        episodes = collections.defaultdict(list)
+        restarts = 0
+        for t in range(S):
+            if t % HORIZON == 0:                               # every env starts a new episode
+                starts = []
+                for e in range(E):
+                    use = self.fifo[e] and self.rng.random() < cfg.restart_rate
+                    starts.append(self.fifo[e].popleft() if use else None)
+                obs, cur_states, ns, restarted = self.venv.reset(starts)
+                restarts += sum(s is not None for s in starts)
+                succ_prev = np.zeros(E, bool)
+                gaps = np.array([_gap(s) for s in cur_states], np.float32)
+            with torch.no_grad():
+                a, lp, v = self.model.act(torch.as_tensor(obs, device=self.device))
+            acts = a.cpu().numpy()
+            nobs, rew, trunc, infos, new_states = self.venv.step(acts)
+            succ = np.array([i["success"] for i in infos])
+            if trunc[0]:   # bootstrapped time limit: add gamma V(terminal obs) to the last reward
+                rew = rew + cfg.gamma * self._values(nobs)
+                for e in range(E):
+                    if not restarted[e]:
+                        episodes[int(ns[e])].append(bool(succ[e]))
+            for k, x in (("obs", obs), ("next_obs", nobs), ("act", acts), ("logp", lp.cpu().numpy()),
+                         ("val", v.cpu().numpy()), ("rew", rew), ("done", trunc.astype(np.float32)),
+                         ("succ_t", succ_prev), ("succ", succ), ("gap", gaps), ("n", ns),
+                         ("restarted", restarted)):
+                buf[k][t] = x
+            buf["oor"][t] = [i["out_of_reach"] for i in infos]
+            buf["sky"][t] = [i["skyline"] for i in infos]
+            states[t] = cur_states
+            obs, cur_states, succ_prev = nobs, new_states, succ
+        buf["last_val"] = self._values(obs)       # unused: iterations end on episode boundaries
+        buf["states"] = states
+        buf["raw_rew"] = np.where(buf["succ"], 0.1, 0.0).astype(np.float32)
+        for n, outcomes in episodes.items():
+            self.recent.setdefault(n, collections.deque(maxlen=100)).extend(outcomes)
+        buf["episode_success"] = {n: float(np.mean(o)) for n, o in episodes.items()}
+        buf["restart_fraction"] = restarts / (E * S / HORIZON)
+        return buf
+
+    # -- GAE with bootstrapped time limits ----------------------------------------------------
+    def gae(self, roll):
+        cfg = self.cfg
+        S = cfg.steps_per_iter
+        adv = np.zeros_like(roll["rew"])
+        last = np.zeros(cfg.n_envs, np.float32)
+        for t in reversed(range(S)):
+            nonterm = 1.0 - roll["done"][t]
+            next_v = roll["val"][t + 1] if t + 1 < S else roll["last_val"]
+            delta = roll["rew"][t] + cfg.gamma * next_v * nonterm - roll["val"][t]
+            last = delta + cfg.gamma * cfg.lam * nonterm * last
+            adv[t] = last
+        return adv, adv + roll["val"]
+
+    def _flat(self, roll, *keys):
+        return [torch.as_tensor(roll[k].reshape((-1,) + roll[k].shape[2:]), device=self.device) for k in keys]
+
+    def _minibatches(self):
+        b = self.cfg.batch
+        k = max(1, round(b / self.cfg.minibatch))      # every sample in exactly one minibatch
+        perm = torch.as_tensor(self.rng.permutation(b), device=self.device)
+        return list(torch.tensor_split(perm, k))
+
+    # -- policy phase -------------------------------------------------------------------------
+    def policy_phase(self, roll, adv) -> dict:
+        cfg = self.cfg
+        obs, act, logp_old = self._flat(roll, "obs", "act", "logp")
+        adv = torch.as_tensor(adv.reshape(-1), device=self.device)
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)          # normalised over the batch
+        params = list(self.model.parameters())
+        out = collections.defaultdict(list)
+        for _ in range(cfg.epochs):
+            for mb in self._minibatches():
+                logp, ent, _ = self.model.evaluate(obs[mb], act[mb])
+                ratio = torch.exp(logp - logp_old[mb])
+                surr = torch.min(ratio * adv[mb], ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv[mb])
+                loss = -surr.mean() - cfg.ent_coef * ent.mean()     # the value head is not trained here
+                self.opt_pi.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                self.opt_pi.step()
+                out["policy_loss"].append(-surr.mean().item())
+                out["entropy"].append(ent.mean().item())
+                out["clipfrac"].append(((ratio - 1).abs() > cfg.clip).float().mean().item())
+        return {k: float(np.mean(v)) for k, v in out.items()}
+
+    # -- auxiliary (value) phase --------------------------------------------------------------
+    def aux_phase(self, roll, ret) -> dict:
+        cfg = self.cfg
+        obs, nobs, act, oor = self._flat(roll, "obs", "next_obs", "act", "oor")
+        ret = torch.as_tensor(ret.reshape(-1), device=self.device)
+        with torch.no_grad():   # the clone target: the policy as it left the policy phase
+            old = [self.model.dist(obs[i:i + 4096]).tensors() for i in range(0, len(obs), 4096)]
+            old_id = torch.cat([o[0] for o in old])
+            old_pose = torch.cat([o[1] for o in old])
+        params = list(self.model.parameters()) + list(self.aux.parameters())
+        out = collections.defaultdict(list)
+        for _ in range(cfg.aux_epochs):
+            for mb in self._minibatches():
+                feats, valid = self.model(obs[mb])
+                v = self.model._value(feats, valid)
+                v_loss = F.mse_loss(v, ret[mb])
+                kl = self.model.kl((old_id[mb], old_pose[mb]), obs[mb]).mean()
+                loss = cfg.vf_coef * v_loss + cfg.clone_coef * kl
+                if cfg.aux_coef > 0:
+                    f1, _ = self.model(nobs[mb])
+                    aux = self.aux.loss(feats, f1, valid, act[mb], oor[mb])
+                    loss = loss + cfg.aux_coef * aux
+                    out["aux_loss"].append(aux.item())
+                self.opt_aux.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                self.opt_aux.step()
+                out["value_loss"].append(v_loss.item())
+                out["clone_kl"].append(kl.item())
+        return {k: float(np.mean(v)) for k, v in out.items()}
+
+    # -- Prioritized Memory Resets --------------------------------------------------------------
+    def pmr_hook(self, roll) -> dict:
+        cfg, st = self.cfg, self.store
+        stats = dict(restart_fraction=roll["restart_fraction"],
+                     **{f"success_{n}": s for n, s in roll["episode_success"].items()})
+        if cfg.pmr == "none":
+            return stats
+        flat = lambda k: roll[k].reshape((-1,) + roll[k].shape[2:])
+        obs, nobs = flat("obs"), flat("next_obs")
+        v, vn = self._values(obs), self._values(nobs)
+        mask = 1.0 - flat("done")
+        pr = PMRStore.priority_td(v, vn, flat("raw_rew"), mask, cfg.gamma)
+        states = [s for row in roll["states"] for s in row]
+        ins = st.insert_batch(states, obs, nobs, flat("raw_rew"), mask, flat("act"), flat("oor"),
+                              flat("sky"), flat("gap"), flat("n"), pr, self.iter,
+                              top_fraction=cfg.pmr_top_fraction, successes=flat("succ_t"))
+        # priorities go stale as the value function moves: recompute all of them
+        st.recompute(self._values, cfg.gamma)
+        k = max(cfg.n_envs, int(round(cfg.dispatch_fraction * cfg.batch)))
+        top = st.top(k, self.rng)
+        self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
+        for j, s in enumerate(top.states):
+            self.fifo[j % cfg.n_envs].append(_unpad(s))
+        q = st.priority_quantiles()
+        stats.update(pmr_size=len(st), pmr_new=ins.get("new", 0), pmr_p50=q["p50"], pmr_p90=q["p90"],
+                     pmr_max=q["max"], pmr_dispatched=len(top.states))
+        return stats
+
+    # -- curriculum (FACTS §6) -------------------------------------------------------------------
+    def update_curriculum(self):
+        for n, d in self.recent.items():
+            if len(d) < 50:
+                continue
+            s = float(np.mean(d))
+            if s > 0.6:
+                self.hard_ratio[n] = min(0.91, self.hard_ratio[n] + 0.1)
+            elif s < 0.3:
+                self.hard_ratio[n] = max(0.01, self.hard_ratio[n] - 0.1)
+
+    # -- evaluation during training (FACTS §8: hard range per N, argmax, no restarts) ----------
+    def evaluate(self) -> dict:
+        from .evaluate import run_episodes
+        out = {}
+        for n in self.cfg.n_choices:
+            cfg = TaskConfig(n_choices=(n,), gap_range=hard_range(n))
+            res = run_episodes(self.model, self.venv, cfg, self.cfg.eval_episodes, seed=10 ** 6 + self.iter)
+            out[f"eval_hard_{n}"] = res["success_rate"]
+        self.venv.set_cfg(self._task_cfg())
+        return out
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state(self, pmr_items: int | None = None) -> dict:
+        return dict(model=self.model.state_dict(), aux=self.aux.state_dict(),
+                    opt_pi=self.opt_pi.state_dict(), opt_aux=self.opt_aux.state_dict(),
+                    cfg=asdict(self.cfg), iter=self.iter, env_steps=self.env_steps,
+                    train_seconds=self.train_seconds, best=self.best, hard_ratio=dict(self.hard_ratio),
+                    recent={n: list(d) for n, d in self.recent.items()},
+                    fifo=[list(f) for f in self.fifo], rng=self.rng.bit_generator.state,
+                    torch_rng=torch.get_rng_state(), env_rng=self.venv.get_rng_states() if self.venv else None,
+                    store_rng=self.store.rng.bit_generator.state)
+
+    def save_checkpoint(self, path: Path, pmr_items: int | None = None):
+        """Weights, optimisers, counters, curriculum, RNGs (torch file without pickled code
+        objects) and the PMR store (npz; trimmed to pmr_items for a small resume point)."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        tmp = path / "trainer.pt.tmp"
+        torch.save(self.state(), tmp)
+        tmp.replace(path / "trainer.pt")
+        sd = self.store.state_dict() if pmr_items is None else self.store.trimmed(pmr_items)
+        np.savez_compressed(path / "pmr.tmp.npz", **sd)
+        (path / "pmr.tmp.npz").replace(path / "pmr.npz")
+
+    def load_checkpoint(self, path: Path):
+        path = Path(path)
+        s = torch.load(path / "trainer.pt", weights_only=False)
+        self.model.load_state_dict(s["model"])
+        self.aux.load_state_dict(s["aux"])
+        self.opt_pi.load_state_dict(s["opt_pi"])
+        self.opt_aux.load_state_dict(s["opt_aux"])
+        self.iter, self.env_steps, self.train_seconds = s["iter"], s["env_steps"], s["train_seconds"]
+        self.best = s["best"]
+        self.hard_ratio = {int(k): v for k, v in s["hard_ratio"].items()}
+        self.recent = {int(n): collections.deque(d, maxlen=100) for n, d in s["recent"].items()}
+        self.fifo = [collections.deque(f) for f in s["fifo"]]
+        self.rng.bit_generator.state = s["rng"]
+        torch.set_rng_state(s["torch_rng"])
+        if s.get("env_rng") and self.venv:
+            self.venv.set_rng_states(s["env_rng"])
+        with np.load(path / "pmr.npz", allow_pickle=False) as d:
+            self.store.load_state_dict(d)
+        self.store.rng.bit_generator.state = s["store_rng"]
+
+
+def _gap(state) -> float:
+    """Gap between the inner cliff faces from a World state vector."""
+    return float(state[5] - state[2] - 0.2)
+
+
+def _unpad(s):
+    n = int(s[0])
+    return np.asarray(s[:7 + 15 * n], np.float64)
+
+
+class ScalarLog:
+    """Per-iteration scalars to a CSV and TensorBoard event files."""
+
+    def __init__(self, run_dir: Path):
+        self.path = Path(run_dir) / "scalars.csv"
+        self.keys = None
+        if self.path.exists():
+            with open(self.path) as f:
+                self.keys = next(csv.reader(f), None)
+        from torch.utils.tensorboard import SummaryWriter
+        self.tb = SummaryWriter(str(Path(run_dir) / "tb"))
+
+    def write(self, row: dict):
+        row = {k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}
+        if self.keys is None:
+            self.keys = list(row)
+            with open(self.path, "w", newline="") as f:
+                csv.writer(f).writerow(self.keys)
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([row.get(k, "") for k in self.keys])
+        for k, v in row.items():
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                self.tb.add_scalar(k, v, row.get("env_steps", 0))
+        self.tb.flush()

@@ -1,0 +1,184 @@
+"""`cell train`: train a designer with PPG + PMR + inverse dynamics, resumable in chunks.
+
+Full checkpoints go to runs/RUN/checkpoint/ (ignored by git); the best policy by evaluation
+is exported to --export (a policy folder) together with a small resume point (weights,
+optimisers, counters, curriculum, RNGs, the top of the PMR store) that is fit to commit.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+
+from ..errors import UsageError
+from ..paths import RUNS
+
+
+def add_args(p):
+    p.add_argument("--run", help="run name (folder under runs/); default: a timestamp")
+    p.add_argument("--resume", metavar="RUN", help="resume a run: a run name or a checkpoint folder")
+    p.add_argument("--steps", type=float, default=2e7, help="total env steps (default 2e7)")
+    p.add_argument("--envs", type=int, default=64)
+    p.add_argument("--workers", type=int, default=0, help="rollout processes (default: all cores)")
+    p.add_argument("--steps-per-iter", type=int, default=120, help="per env, a multiple of 30")
+    p.add_argument("--minibatch", type=int, default=2048)
+    p.add_argument("--pmr", choices=["td", "uniform", "aux", "none"], default="td")
+    p.add_argument("--no-aux", action="store_true", help="disable the inverse-dynamics loss")
+    p.add_argument("--blocks-choices", default="3,5,7", help="N drawn uniformly from these")
+    p.add_argument("--gap-hard", action="store_true", help="train only on the hard gap range of each N")
+    p.add_argument("--block", choices=["reference", "standard"], default="reference", help="attention block")
+    p.add_argument("--width", type=int, default=64)
+    p.add_argument("--heads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--export", help="policy folder for the best policy (e.g. policies/bridge-teleport)")
+    p.add_argument("--resume-point", default=None, help="small committed resume point (default EXPORT/resume)")
+    p.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds")
+    p.add_argument("--eval-every", type=int, default=10, help="iterations (0: never)")
+    p.add_argument("--eval-episodes", type=int, default=64, help="per N")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--address", help="Ray cluster address (with --backend ray)")
+    p.add_argument("--init", help="start from this policy folder (fine-tuning)")
+    p.add_argument("--max-minutes", type=float, default=0, help="stop after this wall time (0: no limit)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def _config_from_args(args):
+    from ..designer.ppg import TrainConfig
+    from ..designer.policy import PolicyConfig
+    try:
+        choices = tuple(int(x) for x in args.blocks_choices.split(","))
+    except ValueError:
+        raise UsageError(f"--blocks-choices: expected integers like 3,5,7, got {args.blocks_choices}") from None
+    if any(not 1 <= n <= 7 for n in choices):
+        raise UsageError("--blocks-choices: each N must be within 1..7")
+    if args.steps_per_iter <= 0 or args.steps_per_iter % 30:
+        raise UsageError("--steps-per-iter: must be a positive multiple of 30 (the horizon)")
+    if args.envs < 1 or args.minibatch < 1 or args.steps <= 0:
+        raise UsageError("--envs, --minibatch and --steps must be positive")
+    if args.device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda: no CUDA device is available here")
+    try:
+        pcfg = PolicyConfig(width=args.width, heads=args.heads, block=args.block)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return TrainConfig(total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
+                       steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
+                       aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
+                       checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
+                       eval_episodes=args.eval_episodes, device=args.device, policy=pcfg.to_dict())
+
+
+def _resolve_resume(name) -> Path:
+    p = Path(name)
+    for cand in (p, RUNS / name / "checkpoint", p / "checkpoint", p / "resume"):
+        if (cand / "trainer.pt").exists():
+            return cand
+    raise UsageError(f"--resume {name}: no checkpoint found (looked for trainer.pt in {p}, runs/{name}/checkpoint)")
+
+
+def run(args) -> int:
+    import torch
+    from ..designer.ppg import ScalarLog, Trainer, TrainConfig
+    from ..designer.policy_file import load_policy, read_card, save_policy
+
+    if args.backend == "ray":
+        from ..designer.ray_backend import check_ray
+        check_ray(args.address)
+    init = None
+    if args.resume:
+        ck = _resolve_resume(args.resume)
+        saved = torch.load(ck / "trainer.pt", weights_only=False)
+        cfg = TrainConfig(**{f.name: saved["cfg"][f.name] for f in fields(TrainConfig) if f.name in saved["cfg"]})
+        cfg.n_choices = tuple(cfg.n_choices)
+        if args.steps != 2e7:
+            cfg.total_steps = int(args.steps)
+        run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
+    else:
+        cfg = _config_from_args(args)
+        run_dir = RUNS / (args.run or time.strftime("%Y%m%d-%H%M%S"))
+        if (run_dir / "checkpoint" / "trainer.pt").exists():
+            raise UsageError(f"run {run_dir.name} exists; use --resume {run_dir.name} or another --run")
+        if args.init:
+            init, _ = load_policy(args.init)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    export = Path(args.export) if args.export else None
+    resume_point = Path(args.resume_point) if args.resume_point else (export / "resume" if export else None)
+
+    trainer = Trainer(cfg, run_dir, init_policy=init)
+    trainer.open_envs()
+    if args.resume:
+        trainer.load_checkpoint(ck)
+    (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    log = ScalarLog(run_dir)
+    chunk = dict(start_steps=trainer.env_steps, start=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    card_chunks = []
+    if export and (export / "policy.json").exists():
+        try:
+            card_chunks = read_card(export).get("training", {}).get("chunks", [])
+        except UsageError:
+            card_chunks = []
+    t0 = last_ck = time.time()
+    start_steps = trainer.env_steps
+
+    def export_policy(evals):
+        if not export:
+            return
+        c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3))
+        save_policy(export, trainer.model, dict(
+            name=export.name, low_level="teleport",
+            training=dict(env_steps=trainer.env_steps, hours=round(trainer.train_seconds / 3600, 3),
+                          iterations=trainer.iter, run=str(run_dir.name), config=asdict(cfg),
+                          chunks=card_chunks + [c]),
+            evaluation=dict(during_training=evals, protocol="argmax, no restarts, hard gap range per N")),
+            aux=trainer.aux)
+
+    def checkpoint():
+        trainer.save_checkpoint(run_dir / "checkpoint")
+        if resume_point:
+            trainer.save_checkpoint(resume_point, pmr_items=2000)
+
+    try:
+        while trainer.env_steps < cfg.total_steps:
+            stats = trainer.iteration()
+            if cfg.eval_every and trainer.iter % cfg.eval_every == 0:
+                ev = trainer.evaluate()
+                stats.update(ev)
+                score = ev.get(f"eval_hard_{max(cfg.n_choices)}", 0.0) + 1e-3 * sum(ev.values())
+                if score > trainer.best:
+                    trainer.best = score
+                    export_policy(ev)
+            stats["wall_steps_per_s"] = (trainer.env_steps - start_steps) / (time.time() - t0)
+            log.write(stats)
+            if not args.quiet:
+                _progress(trainer, cfg, stats, t0, start_steps)
+            if time.time() - last_ck > cfg.checkpoint_every_s:
+                checkpoint()
+                last_ck = time.time()
+            if args.max_minutes and time.time() - t0 > args.max_minutes * 60:
+                break
+    except KeyboardInterrupt:
+        print("\ntrain: interrupted, writing a checkpoint", file=sys.stderr)
+    finally:
+        checkpoint()
+        trainer.close()
+    done = trainer.env_steps - start_steps
+    print(f"\ntrain: {done} env steps in {time.time() - t0:.0f} s "
+          f"({done / max(time.time() - t0, 1e-9):.0f} env steps/s end to end); run {run_dir}")
+    return 0
+
+
+def _progress(trainer, cfg, stats, t0, start_steps):
+    rate = stats["wall_steps_per_s"]
+    left = (cfg.total_steps - trainer.env_steps) / max(rate, 1e-9)
+    frac = trainer.env_steps / cfg.total_steps
+    bar = "#" * int(frac * 20)
+    succ = " ".join(f"s{n}={stats.get(f'success_{n}', float('nan')):.2f}" for n in cfg.n_choices)
+    ev = " ".join(f"e{k[-1]}={v:.2f}" for k, v in stats.items() if k.startswith("eval_hard_"))
+    print(f"[{bar:20s}] it {trainer.iter} {trainer.env_steps / 1e6:.2f}M/{cfg.total_steps / 1e6:.0f}M "
+          f"{rate:.0f} st/s ETA {left / 3600:.1f} h | {succ} {ev} pmr {stats.get('pmr_size', 0)} "
+          f"ent {stats.get('entropy', 0):.2f}", file=sys.stderr, flush=True)
