@@ -80,6 +80,8 @@ class DesignEnv:
 
     # -- episode -------------------------------------------------------------------------------
     def reset(self, state: np.ndarray | None = None, scene: Scene | None = None) -> np.ndarray:
+        if not self.world.full:      # no solver history: a restored state replays exactly
+            self.world.rebuild()
         if state is not None:
             self.world.set_state(state, redraw_restitution=True)
             self.restarted = True

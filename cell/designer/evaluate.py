@@ -45,7 +45,9 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
                 results.append((int(ns[e]), bool(succ[e])))
                 if keep_final:
                     finals.append(states[e])
-    return summarise(results, finals if keep_final else None)
+    out = summarise(results, finals if keep_final else None)
+    out["outcomes"] = results
+    return out
 
 
 def summarise(results, finals=None) -> dict:

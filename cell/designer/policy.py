@@ -214,7 +214,7 @@ class ActorCritic(nn.Module):
         return self.encoder(obs, valid), valid
 
     def _id_logits(self, feats: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        tok = self.id_head(feats).squeeze(-1).masked_fill(~valid, MASK)
+        tok = self.id_head(feats).squeeze(-1).masked_fill(~_selectable(valid), MASK)
         # The reference pools the no-op input over all tokens, padding included (FACTS §11 #5).
         noop = self.noop_head(feats.mean(1))
         if not self.allow_noop:

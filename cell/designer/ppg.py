@@ -104,9 +104,14 @@ class Trainer:
         self.venv: VecEnv | None = None
 
     # -- the environment ------------------------------------------------------------------------
-    def open_envs(self):
+    def open_envs(self, backend: str = "local", address: str | None = None):
         cfg = self.cfg
-        self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed)
+        if backend == "ray":
+            from .vec_env import RayVecEnv
+            self.venv = RayVecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile,
+                                  cfg.seed, address)
+        else:
+            self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed)
 
     def _task_cfg(self) -> TaskConfig:
         return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio))

@@ -1,6 +1,6 @@
-"""A vectorised runner: worker processes, each holding several `DesignEnv`s.
+"""Vectorised runners: groups of `DesignEnv`s in worker processes (default) or Ray actors.
 
-All episodes have the same fixed horizon, so every env in the runner is always at the same
+All episodes have the same fixed horizon, so every env in a runner is always at the same
 step; the learner resets them together with `reset(states)` (a restart state or None for a
 fresh task per env). Env k draws from its own generator seeded by (seed, k).
 """
@@ -15,79 +15,77 @@ from ..tasks import TaskConfig
 from ..sim_twin.world import PROFILES
 
 
-def _worker(conn, cfg, profile_name, seeds):
-    from .env import DesignEnv
-    envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s) for s in seeds]
-    while True:
-        cmd, arg = conn.recv()
-        if cmd == "step":
-            out = []
-            for env, a in zip(envs, arg):
-                obs, r, trunc, info = env.step(a)
-                out.append((obs, r, trunc, info, env.get_state()))
-            conn.send(out)
-        elif cmd == "reset":
-            conn.send([(env.reset(state=s), env.get_state(), env.n, env.restarted) for env, s in zip(envs, arg)])
-        elif cmd == "hard_ratio":
-            for env in envs:
-                env.cfg.hard_ratio = dict(arg)
-            conn.send(True)
-        elif cmd == "cfg":
-            for env in envs:
-                env.cfg = arg
-            conn.send(True)
-        elif cmd == "seed":
-            for env, s in zip(envs, arg):
-                env.rng = np.random.default_rng(s)
-                env.world.rng = np.random.default_rng([s, 1])
-            conn.send([True] * len(envs))
-        elif cmd == "rng":
-            if arg is None:
-                conn.send([(env.rng.bit_generator.state, env.world.rng.bit_generator.state) for env in envs])
-            else:
-                for env, (a, b) in zip(envs, arg):
-                    env.rng.bit_generator.state, env.world.rng.bit_generator.state = a, b
-                conn.send(True)
-        elif cmd == "close":
-            conn.send(True)
-            return
+def env_seeds(seed: int, idx) -> list:
+    return [int(np.random.SeedSequence([seed, int(k)]).generate_state(1)[0]) for k in idx]
 
 
-class VecEnv:
-    def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
-                 profile: str = "fast", seed: int = 0):
-        self.n_envs = n_envs
-        self.n_workers = max(1, min(n_workers or os.cpu_count() or 1, n_envs))
-        cfg = cfg or TaskConfig()
-        split = np.array_split(np.arange(n_envs), self.n_workers)
-        self.split = [list(s) for s in split]
-        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
-        self.conns, self.procs = [], []
-        for idx in self.split:
-            a, b = ctx.Pipe()
-            seeds = [int(np.random.SeedSequence([seed, int(k)]).generate_state(1)[0]) for k in idx]
-            proc = ctx.Process(target=_worker, args=(b, cfg, profile, seeds), daemon=True)
-            proc.start()
-            self.conns.append(a)
-            self.procs.append(proc)
+class EnvGroup:
+    """Several envs in one process; every method takes/returns one entry per env."""
 
-    def _scatter(self, cmd, per_env):
-        for c, idx in zip(self.conns, self.split):
-            c.send((cmd, [per_env[k] for k in idx]))
+    def __init__(self, cfg, profile_name, seeds):
+        from .env import DesignEnv
+        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s) for s in seeds]
+
+    def step(self, actions):
         out = []
-        for c in self.conns:
-            out.extend(c.recv())
+        for env, a in zip(self.envs, actions):
+            obs, r, trunc, info = env.step(a)
+            out.append((obs, r, trunc, info, env.get_state()))
         return out
 
-    def _broadcast(self, cmd, arg):
-        for c in self.conns:
-            c.send((cmd, arg))
-        return [c.recv() for c in self.conns]
+    def reset(self, states):
+        return [(env.reset(state=s), env.get_state(), env.n, env.restarted) for env, s in zip(self.envs, states)]
+
+    def hard_ratio(self, ratio):
+        for env in self.envs:
+            env.cfg.hard_ratio = dict(ratio)
+        return True
+
+    def cfg(self, cfg):
+        for env in self.envs:
+            env.cfg = cfg
+        return True
+
+    def seed(self, seeds):
+        for env, s in zip(self.envs, seeds):
+            env.rng = np.random.default_rng(s)
+            env.world.rng = np.random.default_rng([s, 1])
+        return [True] * len(self.envs)
+
+    def rng(self, states):
+        if states is None:
+            return [(e.rng.bit_generator.state, e.world.rng.bit_generator.state) for e in self.envs]
+        for env, (a, b) in zip(self.envs, states):
+            env.rng.bit_generator.state, env.world.rng.bit_generator.state = a, b
+        return [True] * len(self.envs)
+
+
+def _worker(conn, cfg, profile_name, seeds):
+    group = EnvGroup(cfg, profile_name, seeds)
+    while True:
+        cmd, arg = conn.recv()
+        if cmd == "close":
+            conn.send(True)
+            return
+        conn.send(getattr(group, cmd)(arg))
+
+
+class _Runner:
+    """Scatter/gather over groups; subclasses say how a group is called."""
+
+    def _setup(self, n_envs, n_groups):
+        self.n_envs = n_envs
+        self.split = [list(s) for s in np.array_split(np.arange(n_envs), max(1, min(n_groups, n_envs)))]
+
+    def _scatter(self, cmd, per_env):
+        out = []
+        for r in self._call_all(cmd, [[per_env[k] for k in idx] for idx in self.split]):
+            out.extend(r)
+        return out
 
     def reset(self, states=None):
         """-> obs (E,T,17), states list, ns (E,), restarted (E,)."""
-        states = states if states is not None else [None] * self.n_envs
-        out = self._scatter("reset", states)
+        out = self._scatter("reset", states if states is not None else [None] * self.n_envs)
         return (np.stack([o[0] for o in out]), [o[1] for o in out], np.array([o[2] for o in out]),
                 np.array([o[3] for o in out]))
 
@@ -98,27 +96,51 @@ class VecEnv:
                 np.array([o[2] for o in out]), [o[3] for o in out], [o[4] for o in out])
 
     def set_hard_ratio(self, ratio: dict):
-        self._broadcast("hard_ratio", ratio)
+        self._call_all("hard_ratio", [ratio] * len(self.split))
 
     def set_cfg(self, cfg: TaskConfig):
-        self._broadcast("cfg", cfg)
+        self._call_all("cfg", [cfg] * len(self.split))
 
     def seed(self, seed: int):
         """Re-seed env k with (seed, k): evaluation uses seeds disjoint from training."""
-        seeds = [int(np.random.SeedSequence([seed, k]).generate_state(1)[0]) for k in range(self.n_envs)]
-        self._scatter("seed", seeds)
+        self._scatter("seed", env_seeds(seed, range(self.n_envs)))
 
     def get_rng_states(self):
         out = []
-        for r in self._broadcast("rng", None):
+        for r in self._call_all("rng", [None] * len(self.split)):
             out.extend(r)
         return out
 
     def set_rng_states(self, states):
-        for c, idx in zip(self.conns, self.split):
-            c.send(("rng", [states[k] for k in idx]))
-        for c in self.conns:
-            c.recv()
+        self._scatter("rng", states)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class VecEnv(_Runner):
+    """Worker processes (forkserver), each holding a group of envs."""
+
+    def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
+                 profile: str = "fast", seed: int = 0):
+        self._setup(n_envs, n_workers or os.cpu_count() or 1)
+        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+        self.conns, self.procs = [], []
+        for idx in self.split:
+            a, b = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(b, cfg or TaskConfig(), profile, env_seeds(seed, idx)),
+                               daemon=True)
+            proc.start()
+            self.conns.append(a)
+            self.procs.append(proc)
+
+    def _call_all(self, cmd, args):
+        for c, a in zip(self.conns, args):
+            c.send((cmd, a))
+        return [c.recv() for c in self.conns]
 
     def close(self):
         for c in self.conns:
@@ -131,9 +153,29 @@ class VecEnv:
             proc.join(timeout=2)
             if proc.is_alive():
                 proc.terminate()
+        self.conns, self.procs = [], []
 
-    def __enter__(self):
-        return self
 
-    def __exit__(self, *exc):
-        self.close()
+class RayVecEnv(_Runner):
+    """The same runner with each env group a Ray actor (an existing cluster via `address`)."""
+
+    def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
+                 profile: str = "fast", seed: int = 0, address: str | None = None):
+        import ray
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            else:
+                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        self._ray = ray
+        self._setup(n_envs, n_workers or os.cpu_count() or 1)
+        actor = ray.remote(num_cpus=0)(EnvGroup)     # physics-bound groups share the node's CPUs
+        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx)) for idx in self.split]
+
+    def _call_all(self, cmd, args):
+        return self._ray.get([getattr(a, cmd).remote(x) for a, x in zip(self.actors, args)])
+
+    def close(self):
+        for a in getattr(self, "actors", []):
+            self._ray.kill(a)
+        self.actors = []

@@ -86,8 +86,15 @@ class World:
         self.rng = np.random.default_rng(seed)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
         self.p = _Client(self.cid)
+        self._build_static()
+        if scene is not None:
+            self.load_scene(scene)
+
+    def _build_static(self):
+        """Physics settings, plane, table, cliffs and (full worlds) the robot; no blocks."""
+        profile, full = self.profile, self.full
         self.p.setGravity(0, 0, GRAVITY)
-        params = dict(fixedTimeStep=profile.dt)
+        params = dict(fixedTimeStep=profile.dt, deterministicOverlappingPairs=1)
         if profile.solver_iterations:
             params["numSolverIterations"] = profile.solver_iterations
         self.p.setPhysicsEngineParameter(**params)
@@ -99,6 +106,7 @@ class World:
         else:  # the table top as one box: blocks only ever touch the top
             self.table = self._box((0.5, 0.75, 0.02), (1.2, 0.6, -0.02), mass=0)
         self.p.changeDynamics(self.table, -1, lateralFriction=TABLE_FRICTION)
+        self.cliff_half = [(CLIFF_HALF,) * 3, (CLIFF_HALF,) * 3]
         self.cliffs = [self._box((CLIFF_HALF,) * 3, (CLIFF_X, y, CLIFF_HALF), mass=0, rgba=(0.55, 0.45, 0.35, 1))
                        for y in (0.2, 1.0)]
         self.robot = None
@@ -115,9 +123,13 @@ class World:
         self.block_ids: list[int] = []
         self.marker_ids: list = []
         self.cliff_markers = [0, 1]
-        self.cliff_half = [(CLIFF_HALF,) * 3, (CLIFF_HALF,) * 3]
-        if scene is not None:
-            self.load_scene(scene)
+
+    def rebuild(self):
+        """A fresh simulation (no solver history): the same state then gives the same outcome
+        in any world. Cheap for training worlds (boxes only); full worlds reload meshes."""
+        self.p.resetSimulation()
+        self._build_static()
+
 
     # -- construction ---------------------------------------------------------------------------
     def _box(self, half, pos, mass, rgba=(0.8, 0.8, 0.8, 1), quat=(0, 0, 0, 1)):

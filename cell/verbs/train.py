@@ -87,8 +87,10 @@ def run(args) -> int:
     from ..designer.policy_file import load_policy, read_card, save_policy
 
     if args.backend == "ray":
-        from ..designer.ray_backend import check_ray
-        check_ray(args.address)
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise UsageError("--backend ray: ray is not installed (pip install 'bridge-cell[ray]')") from None
     init = None
     if args.resume:
         ck = _resolve_resume(args.resume)
@@ -110,7 +112,7 @@ def run(args) -> int:
     resume_point = Path(args.resume_point) if args.resume_point else (export / "resume" if export else None)
 
     trainer = Trainer(cfg, run_dir, init_policy=init)
-    trainer.open_envs()
+    trainer.open_envs(args.backend, args.address)
     if args.resume:
         trainer.load_checkpoint(ck)
     (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))

@@ -1,0 +1,48 @@
+"""`cell design`: dry run — the designer's instruction sequence and the twin's verdict, by
+teleport in the twin (no motion planning)."""
+from __future__ import annotations
+
+import json
+import math
+
+from ..paths import DEFAULT_TELEPORT_POLICY
+from .common import add_task_args, scene_from_args
+
+
+def add_args(p):
+    add_task_args(p)
+    p.add_argument("--policy", default=str(DEFAULT_TELEPORT_POLICY), help="policy folder")
+    p.add_argument("--profile", choices=["reference", "fast"], default="reference",
+                   help="settle schedule of the twin (default: the reference schedule)")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args) -> int:
+    from ..designer.designer import Designer, dry_run
+    from ..designer.env import DesignEnv
+    from ..sim_twin.world import PROFILES
+    scene = scene_from_args(args)
+    designer = Designer(args.policy)
+    env = DesignEnv(profile=PROFILES[args.profile], seed=args.seed)
+    steps = dry_run(designer, env, scene)
+    ok = bool(steps and steps[-1].success)
+    rows = []
+    for s in steps:
+        if s.placement is None:
+            rows.append(dict(step=s.step, noop=True, success=s.success))
+            continue
+        b = scene.blocks[s.placement.index]
+        rows.append(dict(step=s.step, block=b.id, length=b.length, y=round(s.placement.y, 4),
+                         z=round(s.placement.z, 4), theta_deg=round(math.degrees(s.placement.theta), 2),
+                         success=s.success))
+    if not args.json:
+        for r in rows:
+            if r.get("noop"):
+                print(f"{r['step']:2d}  no-op")
+            else:
+                print(f"{r['step']:2d}  block {r['block']} ({r['length'] * 100:.1f} cm) -> y {r['y']:.3f} z {r['z']:.3f} "
+                      f"theta {r['theta_deg']:+.1f} deg{'  [bridge stands]' if r['success'] else ''}")
+        print(f"verdict: {'bridge stands' if ok else 'no bridge'} after {len(steps)} steps "
+              f"(gap {scene.gap * 100:.1f} cm, policy {args.policy})")
+    print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy)) if args.json else "", end="\n" if args.json else "")
+    return 0 if ok else 1

@@ -1,0 +1,98 @@
+"""`cell eval`: success rate of a policy with a 95 % interval, per N, argmax, no restarts.
+
+Default: the headline distribution (7 blocks, gap [2.75L, 3.75L] = [0.55, 0.75] m).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+from ..errors import UsageError
+from ..paths import DEFAULT_TELEPORT_POLICY
+from ..tasks import HEADLINE
+
+
+def add_args(p):
+    p.add_argument("--policy", default=str(DEFAULT_TELEPORT_POLICY), help="policy folder")
+    p.add_argument("--episodes", type=int, default=128)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (streams disjoint from training)")
+    p.add_argument("--blocks", default="7", help="N, or several: 3,5,7 (episodes split evenly)")
+    p.add_argument("--gap-min", type=float, default=HEADLINE["gap_range"][0], help="metres")
+    p.add_argument("--gap-max", type=float, default=HEADLINE["gap_range"][1], help="metres")
+    p.add_argument("--low-level", choices=["teleport", "motion"], default="teleport")
+    p.add_argument("--envs", type=int, default=16)
+    p.add_argument("--report", help="write the JSON report here (default: POLICY/eval-<tag>.json)")
+    p.add_argument("--png", help="PNG grid of final structures")
+    p.add_argument("--json", action="store_true", help="last line: one JSON object")
+
+
+def run(args) -> int:
+    from ..designer.evaluate import run_episodes, summarise
+    from ..designer.policy_file import load_policy
+    from ..designer.vec_env import VecEnv
+    from ..tasks import TaskConfig
+    try:
+        ns = [int(x) for x in args.blocks.split(",")]
+    except ValueError:
+        raise UsageError(f"--blocks: expected N or a list like 3,5,7, got {args.blocks}") from None
+    if any(not 1 <= n <= 7 for n in ns):
+        raise UsageError("--blocks: each N must be within 1..7")
+    if not (math.isfinite(args.gap_min) and math.isfinite(args.gap_max) and 0 < args.gap_min <= args.gap_max):
+        raise UsageError(f"--gap-min/--gap-max: need 0 < min <= max (metres), got {args.gap_min}, {args.gap_max}")
+    if args.episodes < 1:
+        raise UsageError("--episodes: must be >= 1")
+    if args.low_level == "motion":
+        raise UsageError("--low-level motion: the motion generator's evaluation is not available in this version")
+    model, card = load_policy(args.policy)
+    results, finals = [], []
+    with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed) as venv:
+        for k, n in enumerate(ns):
+            cfg = TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max))
+            share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
+            r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png))
+            results += r["outcomes"]
+            finals += r.get("final_states", [])
+    out = summarise(results)
+    out.update(policy=str(args.policy), low_level=args.low_level, gap=[args.gap_min, args.gap_max],
+               seed=args.seed, blocks=ns)
+    tag = f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}"
+    report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
+    try:
+        report.write_text(json.dumps(out, indent=1))
+    except OSError as e:
+        raise UsageError(f"--report {report}: {e.strerror}") from None
+    if args.png:
+        _grid(finals, args.png)
+    lo, hi = out["ci95"]
+    if not args.json:
+        print(f"success {out['success_rate']:.3f} (95 % CI {lo:.3f}-{hi:.3f}) over {out['episodes']} episodes")
+        for n, r in out["per_n"].items():
+            print(f"  N={n}: {r['success_rate']:.3f} over {r['episodes']}")
+        print(f"report: {report}")
+    else:
+        print(json.dumps(out))
+    return 0
+
+
+def _grid(states, path, cols=8):
+    import cv2
+    import numpy as np
+    from ..sim_twin.world import FAST, Camera, World, scene_from_state
+    cam = Camera(eye=(2.2, 0.6, 0.45), target=(1.3, 0.6, 0.15), width=240, height=160, fov_deg=45)
+    w = World(profile=FAST, full=False)
+    tiles = []
+    for s in states[:64]:
+        scene, _ = scene_from_state(np.asarray(s))
+        w.load_scene(scene)
+        cam.target = (1.3, scene.valley_y, 0.15)
+        cam.eye = (2.2, scene.valley_y, 0.45)
+        tiles.append(w.render(cam)[0])
+    w.close()
+    if not tiles:
+        return
+    while len(tiles) % cols:
+        tiles.append(np.full_like(tiles[0], 255))
+    rows = [np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)]
+    cv2.imwrite(str(path), np.vstack(rows)[..., ::-1])

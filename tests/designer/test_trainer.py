@@ -1,0 +1,95 @@
+"""The PPG trainer: resume reproduces the next iteration exactly; policy folders are checked."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cell.cli import main
+from cell.designer.policy import ActorCritic
+from cell.designer.policy_file import CARD, WEIGHTS, PolicyError, load_policy, save_policy
+from cell.designer.ppg import TrainConfig, Trainer
+
+
+def tiny(seed=0, **kw):
+    return TrainConfig(n_envs=4, n_workers=2, steps_per_iter=30, minibatch=60, epochs=2, aux_epochs=2,
+                       eval_every=0, seed=seed, **kw)
+
+
+def _params(model):
+    return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+
+def test_resume_reproduces_the_next_iteration(tmp_path):
+    a = Trainer(tiny(), tmp_path / "a")
+    a.open_envs()
+    try:
+        a.iteration()
+        a.save_checkpoint(tmp_path / "ck")
+        stats_a = a.iteration()
+        after_a = _params(a.model)
+    finally:
+        a.close()
+    b = Trainer(tiny(), tmp_path / "b")
+    b.open_envs()
+    try:
+        b.load_checkpoint(tmp_path / "ck")
+        assert b.iter == 1 and b.env_steps == 120
+        stats_b = b.iteration()
+        after_b = _params(b.model)
+    finally:
+        b.close()
+    assert stats_a["policy_loss"] == pytest.approx(stats_b["policy_loss"], abs=1e-6)
+    assert stats_a["value_loss"] == pytest.approx(stats_b["value_loss"], abs=1e-6)
+    assert torch.allclose(after_a, after_b, atol=1e-6)
+    assert stats_a["pmr_size"] == stats_b["pmr_size"]
+
+
+def test_pmr_restarts_and_time_limit_bootstrap(tmp_path):
+    t = Trainer(tiny(pmr="td"), tmp_path)
+    t.open_envs()
+    try:
+        t.iteration()
+        assert len(t.store) > 0
+        assert sum(len(f) for f in t.fifo) > 0           # states dispatched for restarts
+        roll = t.rollout()
+        assert roll["done"][-1].all() and not roll["done"][:-1].any()   # 30 steps, one episode
+        assert 0.0 < roll["restart_fraction"] <= 1.0
+    finally:
+        t.close()
+
+
+def test_policy_folder_round_trip_and_refusals(tmp_path, capsys):
+    m = ActorCritic()
+    save_policy(tmp_path / "p", m, dict(name="p"))
+    m2, card = load_policy(tmp_path / "p")
+    obs = torch.zeros(1, 9, 17)
+    obs[0, 7:, 16] = 1
+    obs[0, 0, :3] = 0.5
+    assert torch.allclose(m.value(obs), m2.value(obs))
+    # a card made for another observation spec
+    card = json.loads((tmp_path / "p" / CARD).read_text())
+    card["spec_hash"] = "0000"
+    (tmp_path / "p" / CARD).write_text(json.dumps(card))
+    with pytest.raises(PolicyError, match="spec"):
+        load_policy(tmp_path / "p")
+    # corrupt weights through the CLI: one line, exit 2
+    save_policy(tmp_path / "q", m, dict(name="q"))
+    (tmp_path / "q" / WEIGHTS).write_bytes(b"not a safetensors file")
+    assert main(["design", "--policy", str(tmp_path / "q")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "corrupt" in err[0] and "Traceback" not in err[0]
+    assert main(["eval", "--policy", str(tmp_path / "missing")]) == 2
+
+
+def test_ray_backend_runs_rollouts(tmp_path):
+    pytest.importorskip("ray")
+    t = Trainer(tiny(), tmp_path)
+    t.open_envs("ray")
+    try:
+        stats = t.iteration()
+        assert np.isfinite(stats["policy_loss"]) and t.env_steps == 120
+    finally:
+        t.close()
+        import ray
+        ray.shutdown()
