@@ -15,6 +15,7 @@ keeps running. `Bus.pair()` opens two sessions connected over loopback TCP (test
 from __future__ import annotations
 
 import json
+import os
 import re
 import sys
 import threading
@@ -41,6 +42,10 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     if bus.lease_ms is not None:
         put("transport/link/tx/lease", json.dumps(int(bus.lease_ms)))
     t = bus.tls
+    for name in ("root_ca", "cert", "key"):
+        p = getattr(t, name)
+        if p and not os.path.isfile(p):
+            raise UsageError(f"bus.tls.{name}: no such file {p}")
     if t.root_ca:
         put("transport/link/tls/root_ca_certificate", json.dumps(t.root_ca))
         for side in ("listen", "connect"):
@@ -68,6 +73,10 @@ def _open_error(e: Exception, bus: BusConfig) -> Exception:
             m = re.search(r"bound to (\S+?):\s", text)
             ep = m.group(1) if m else ", ".join(bus.listen)
         return UsageError(f"bus: endpoint {ep} is already in use")
+    if "TLS" in text and ("Missing" in text or "certificate" in text.lower()):
+        return UsageError(f"bus.tls: {_short(e)} (set root_ca, cert and key in [bus.tls])")
+    if "access control" in text.lower():
+        return UsageError(f"bus.access_control: {_short(e)}")
     return Fault(f"bus: cannot open a {bus.mode} session: {_short(e)}")
 
 
@@ -263,7 +272,10 @@ class Bus:
         kw = {"payload": msg.encode(), "encoding": "application/json"} if msg is not None else {}
         for reply in self.session.get(k, timeout=timeout, **kw):
             if reply.ok is None:
-                raise Fault(f"bus: request {suffix}: {reply.err.payload.to_string()}")
+                text = reply.err.payload.to_string()
+                if text == "Timeout":
+                    break
+                raise Fault(f"bus: request {suffix}: {text}")
             try:
                 out = decode(reply.ok.payload.to_bytes())
             except MessageError as e:

@@ -29,7 +29,7 @@ VERBS = {
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
-        raise UsageError(f"{self.prog}: {message}")
+        raise UsageError(message if self.prog == "cell" else f"{self.prog[5:]}: {message}")
 
 
 def _load(verb):
@@ -42,6 +42,8 @@ def _load(verb):
 
 
 def main(argv=None) -> int:
+    from .sim_twin import quiet_import
+    quiet_import("pybullet")          # before anything else imports it: its banner stays off stderr
     argv = sys.argv[1:] if argv is None else argv
     parser = _Parser(prog="cell", description="Bridge Cell: design and build block bridges with an xArm7.")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", parser_class=_Parser)

@@ -43,6 +43,7 @@ class Message:
     VERSION: ClassVar[int] = 1
     SCHEMA: ClassVar[str]
     KEY: ClassVar[str]
+    _FIELDS: ClassVar[tuple]
 
     def body(self) -> dict:
         return dataclasses.asdict(self)
@@ -57,14 +58,11 @@ class Message:
     def from_body(cls, body: dict):
         if not isinstance(body, dict):
             raise MessageError(f"message '{cls.KIND}': body is not an object")
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(body) - set(names))
-        if unknown:
-            raise MessageError(f"message '{cls.KIND}' v{cls.VERSION}: unknown field(s) {', '.join(unknown)}")
-        required = [f.name for f in dataclasses.fields(cls)
-                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-        missing = [n for n in required if n not in body]
-        if missing:
+        names, required = cls._FIELDS
+        if not (required <= body.keys() <= names):
+            unknown, missing = sorted(body.keys() - names), sorted(required - body.keys())
+            if unknown:
+                raise MessageError(f"message '{cls.KIND}' v{cls.VERSION}: unknown field(s) {', '.join(unknown)}")
             raise MessageError(f"message '{cls.KIND}' v{cls.VERSION}: missing field(s) {', '.join(missing)}")
         return cls(**body)
 
@@ -95,6 +93,10 @@ KINDS: dict[str, type] = {}
 
 def _register(cls):
     cls = dataclass(cls)
+    fields = dataclasses.fields(cls)
+    cls._FIELDS = (frozenset(f.name for f in fields),       # (all names, required names)
+                   frozenset(f.name for f in fields if f.default is dataclasses.MISSING
+                             and f.default_factory is dataclasses.MISSING))
     KINDS[cls.KIND] = cls
     return cls
 
@@ -109,7 +111,7 @@ class SceneMsg(Message):
 
     @classmethod
     def of(cls, scene, stage: str = "", source: str = "ground_truth") -> "SceneMsg":
-        return cls(scene=scene.to_dict(), stage=stage, source=source)
+        return cls(scene=json.loads(scene.to_json()), stage=stage, source=source)   # tuples -> lists
 
     def to_scene(self):
         from .scene import Scene
@@ -133,12 +135,18 @@ class Instruction(Message):
 
 @_register
 class TrajectoryMsg(Message):
-    """Joint-space samples: q[k] (rad) at t[k] (s from the start), sampled at `rate` Hz."""
+    """Joint-space samples: q[k] (rad) at t[k] (s from the start), sampled at `rate` Hz.
+    mode "teleport" moves the block without the arm (target = [index, y, z, theta]);
+    ok=False: planning failed, `failure` says why (t and q are then empty)."""
     KIND, SCHEMA, KEY = "trajectory", "cell.Trajectory", TRAJECTORY
     t: list
     q: list
     rate: float
     step: int = 0
+    mode: str = "motion"              # motion | teleport
+    target: list = field(default_factory=list)
+    ok: bool = True
+    failure: str = ""
 
 
 @_register

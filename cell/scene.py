@@ -111,6 +111,8 @@ class Scene:
                 raise SceneError(f"cliffs[{i}].half: must be > 0, got {c.half}")
         if not math.isfinite(self.gap) or self.gap <= 0:
             raise SceneError(f"cliffs: gap between the inner faces must be > 0, got {self.gap:.4f} m")
+        if self.joints is not None:
+            self.joints = list(_vec(self.joints, 7, "joints"))
         if len(self.blocks) > max_blocks:
             raise SceneError(f"blocks: {len(self.blocks)} blocks, the observation supports at most {max_blocks}")
         if len(self.blocks) == 0:
@@ -167,8 +169,8 @@ class Scene:
         try:
             cliffs = [Cliff(id=int(c.get("id", i)), pos=c["pos"], half=c.get("half", (CLIFF_HALF,) * 3),
                             marker_id=c.get("marker_id")) for i, c in enumerate(d["cliffs"])]
-        except (KeyError, TypeError, AttributeError) as e:
-            raise SceneError(f"cliffs: malformed entry ({e})") from None
+        except (KeyError, TypeError, AttributeError, ValueError) as e:
+            raise SceneError(f"cliffs: malformed entry ({type(e).__name__}: {e}); each needs an integer id and a pos") from None
         blocks = []
         for i, b in enumerate(d["blocks"]):
             if not isinstance(b, dict) or "length" not in b:
@@ -179,8 +181,11 @@ class Scene:
                                     lin_vel=b.get("lin_vel", (0, 0, 0)), ang_vel=b.get("ang_vel", (0, 0, 0))))
             except (TypeError, ValueError) as e:
                 raise SceneError(f"blocks[{i}]: malformed entry ({e})") from None
+        meta = d.get("meta") or {}
+        if not isinstance(meta, dict):
+            raise SceneError(f"meta: expected an object, got {type(meta).__name__}")
         return cls(cliffs=cliffs, blocks=blocks, joints=d.get("joints"), source=d.get("source", "file"),
-                   meta=dict(d.get("meta") or {}))
+                   meta=dict(meta))
 
     @classmethod
     def from_json(cls, text: str) -> "Scene":

@@ -329,16 +329,12 @@ def test_optional_fields_default():
 
 
 # -- malformed entries must stay SceneErrors (bad input, CLI exit 2) -----------------------------
-@pytest.mark.xfail(strict=True, reason="BUG scene.py from_dict: int(c.get('id')) ValueError escapes "
-                                       "the cliffs try (catches only KeyError/TypeError/AttributeError)")
 def test_non_integer_cliff_id_is_scene_error():
     d = scene_dict()
     d["cliffs"][0]["id"] = "x"
     expect_error(d, "cliffs")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG scene.py from_dict: dict(d['meta']) raises TypeError/"
-                                       "ValueError (not SceneError) for a non-object meta")
 @pytest.mark.parametrize("meta", [[1, 2], "ab"])
 def test_non_object_meta_is_scene_error(meta):
     expect_error(scene_dict(meta=meta), "meta")
@@ -348,3 +344,8 @@ def test_non_integer_block_id_is_scene_error():
     d = scene_dict()
     d["blocks"][0]["id"] = "x"
     expect_error(d, "blocks[0]")
+
+
+@pytest.mark.parametrize("joints", ["abc", [0.0, "x", 0.0, 0.0, 0.0, 0.0, 0.0], [float("nan")] * 7])
+def test_bad_joints_rejected(joints):
+    expect_error(scene_dict(joints=joints), "joints")

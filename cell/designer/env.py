@@ -95,8 +95,10 @@ class DesignEnv:
     def step(self, action):
         """-> obs, reward, truncated, info (success, substeps, moved, out_of_reach)."""
         pl = decode(action)
+        if pl is not None and pl.index >= self.n:      # an absent slot: nothing to move
+            pl = None
         substeps, oor = 0, False
-        if pl is not None and pl.index < self.n:
+        if pl is not None:
             w = self.world
             if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
                 w.teleport(pl.index, pl.pos, pl.quat)

@@ -24,10 +24,10 @@ def run(args) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(png)), exist_ok=True)
     cv2.imwrite(png, rgb[..., ::-1])
     if args.json:
-        print(scene.to_json(indent=1))
-    else:
-        lens = ", ".join(f"{b.length * 100:.1f}" for b in scene.blocks)
-        print(f"task: {len(scene.blocks)} blocks [{lens}] cm, gap {scene.gap * 100:.1f} cm, "
-              f"valley centre y {scene.valley_y:.3f} m")
+        print(scene.to_json())
+        return 0
+    lens = ", ".join(f"{b.length * 100:.1f}" for b in scene.blocks)
+    print(f"task: {len(scene.blocks)} blocks [{lens}] cm, gap {scene.gap * 100:.1f} cm, "
+          f"valley centre y {scene.valley_y:.3f} m")
     print(f"render: {png}")
     return 0

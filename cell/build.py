@@ -1,0 +1,92 @@
+"""A build, assembled: bus, recorder, the components (all in this process unless they are
+served elsewhere), the controller, and what the operator gets back."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+
+from .controller import Controller, Report
+from .scene import Scene
+
+
+@dataclass
+class BuildResult:
+    report: Report
+    recording: str | None
+    render: object = None          # rgb array of the finished build
+
+    @property
+    def verified(self) -> bool:
+        return self.report.verified
+
+    def summary(self) -> str:
+        r = self.report
+        head = ("bridge built and verified" if r.verified else
+                f"fault: {r.fault}" if r.fault else "finished, bridge not verified")
+        out = (f"{head}: {r.steps} design steps, {r.moves} moves, {r.plan_failures} failed plans, "
+               f"{r.elapsed:.1f} s")
+        if self.recording:
+            out += f"\nrecording: {self.recording}"
+        return out
+
+    def save_render(self, path):
+        if self.render is None:
+            return
+        import cv2
+        cv2.imwrite(str(path), self.render[..., ::-1])
+
+
+def live_display(stage, step, elapsed, detail):
+    if sys.stderr.isatty():
+        print(f"\r\x1b[K[{elapsed:6.1f} s] step {step:2d}  {stage:8s} {detail[:60]}", end="", file=sys.stderr,
+              flush=True)
+    else:
+        print(f"[{elapsed:6.1f} s] step {step:2d}  {stage:8s} {detail}", file=sys.stderr, flush=True)
+
+
+def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = None, low_level: str = "motion",
+              out: str | None = None, gui: bool = False, seed: int = 0, yes: bool = False, speed: float = 0.3,
+              designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
+              display=live_display, bus=None, record: bool = True) -> BuildResult:
+    from .bus import Bus
+    from .components import DesignerService, PlannerService, TwinService
+    from .designer.policy_file import read_card
+    from .recorder import Recorder
+    from .errors import UsageError
+    if arm != "twin":
+        raise UsageError("--arm xarm: the xArm driver is not available in this version")
+    card = read_card(policy) if designer == "policy" else {"name": "scripted"}
+    own_bus = bus is None
+    bus = bus or Bus.open(config)
+    rec = None
+    try:
+        if record:
+            rec = Recorder(bus, out, run=dict(task=scene.to_dict(), policy=card, seed=seed, low_level=low_level,
+                                              arm=arm, scan="ground truth of the twin (perception not in the loop)",
+                                              designer=designer)).start()
+        services = []
+        if "twin" in serve_local:
+            twin = TwinService(bus, scene, low_level=low_level, gui=gui, seed=seed)
+            services.append(twin)
+        if "planner" in serve_local:
+            services.append(PlannerService(bus, low_level=low_level, seed=seed))
+        if "designer" in serve_local:
+            services.append(DesignerService(bus, policy, scripted=(designer == "scripted")))
+        ctl = Controller(bus, display=display)
+        report = ctl.run()
+        if display and sys.stderr.isatty():
+            print(file=sys.stderr)
+        render = None
+        if "twin" in serve_local:
+            from .sim_twin.world import Camera
+            v = scene.valley_y
+            render = twin.world.render(Camera(eye=(2.1, v - 0.6, 0.75), target=(1.3, v, 0.15)))[0]
+        return BuildResult(report, str(rec.path) if rec else None, render)
+    finally:
+        if rec:
+            time.sleep(0.2)        # let the last messages arrive
+            rec.close()
+        if own_bus:
+            bus.close()

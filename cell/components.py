@@ -1,0 +1,148 @@
+"""The cell's components. Each one meets the others only through the bus: it declares a
+liveliness token and serves request/response queryables or publishes topics.
+
+* designer  — rpc/design: SceneMsg -> Instruction (policy, or the scripted baseline)
+* planner   — rpc/plan:   Instruction (+ the latest SceneMsg it heard) -> TrajectoryMsg
+* twin      — rpc/scan:   -> SceneMsg (ground truth of the twin, or perception of its camera)
+              rpc/execute: TrajectoryMsg -> Status; publishes arm/state at the driver rate and
+              stops within one control period when an EStop arrives.
+
+`cell serve COMPONENT` runs one of them alone; `cell build` runs all of them in one process.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+from .designer.env import Placement
+from .errors import Fault
+from .messages import (ARM_STATE, ESTOP, SCENE, ArmState, EStop, Instruction, LogMsg, SceneMsg, Status,
+                       TrajectoryMsg, Verdict)
+from .scene import Scene
+
+RPC_SCAN, RPC_EXECUTE = "rpc/scan", "rpc/execute"
+RPC_DESIGN, RPC_PLAN = "rpc/design", "rpc/plan"
+COMPONENTS = ("designer", "planner", "twin")
+
+
+def instruction_of(p: Placement | None, scene: Scene, step: int, source: str) -> Instruction:
+    if p is None:
+        return Instruction(block_id=-1, index=-1, y=0.0, z=0.0, theta=0.0, step=step, source=source, done=True)
+    return Instruction(block_id=scene.blocks[p.index].id, index=p.index, y=p.y, z=p.z, theta=p.theta,
+                       step=step, source=source)
+
+
+def placement_of(ins: Instruction) -> Placement:
+    return Placement(ins.index, ins.y, ins.z, ins.theta)
+
+
+class DesignerService:
+    """Serves rpc/design with a learned policy (`policy` folder) or the scripted baseline."""
+
+    def __init__(self, bus, policy: str | None = None, scripted: bool = False):
+        from .designer.designer import Designer
+        self.bus = bus
+        self.scripted = scripted
+        self.designer = None if scripted else Designer(policy)
+        self._queue = []
+        bus.serve(RPC_DESIGN, self.design)
+        bus.declare_alive("designer")
+
+    def design(self, msg: SceneMsg) -> Instruction:
+        scene = msg.to_scene()
+        step = int(scene.meta.get("step", 0))
+        if self.scripted:
+            from .designer import scripted
+            if step == 0:
+                self._queue = scripted.plan(scene)
+            p = self._queue.pop(0) if self._queue else None
+            return instruction_of(p, scene, step, "scripted")
+        return instruction_of(self.designer.propose(scene), scene, step, "policy")
+
+
+class PlannerService:
+    """Serves rpc/plan: the motion generator on its own planning world, synced from the
+    latest scene on the bus; `low_level='teleport'` plans nothing (the twin teleports)."""
+
+    def __init__(self, bus, low_level: str = "motion", seed: int = 0):
+        self.bus = bus
+        self.low_level = low_level
+        self.scene: Scene | None = None
+        self._lock = threading.Lock()
+        self.planner = None
+        if low_level == "motion":
+            from .planner.service import MotionPlanner
+            self.planner = MotionPlanner(seed=seed)
+        bus.subscribe(SCENE, self._on_scene)
+        bus.serve(RPC_PLAN, self.plan)
+        bus.declare_alive("planner")
+
+    def _on_scene(self, msg, key):
+        with self._lock:
+            self.scene = msg.to_scene()
+
+    def plan(self, ins: Instruction) -> TrajectoryMsg:
+        with self._lock:
+            scene = self.scene
+        if scene is None:
+            raise Fault("planner: no scene heard on the bus yet")
+        if self.planner is None:
+            return TrajectoryMsg(t=[], q=[], rate=0.0, step=ins.step, mode="teleport",
+                                 target=[ins.index, ins.y, ins.z, ins.theta])
+        return self.planner.plan(scene, placement_of(ins), ins.step)
+
+
+class TwinService:
+    """The twin as the arm and the camera: ground-truth scans, trajectory execution with
+    arm states on the bus, and e-stop."""
+
+    def __init__(self, bus, scene: Scene, low_level: str = "motion", gui: bool = False, seed: int = 0,
+                 rate: float = 100.0):
+        from .sim_twin.world import REFERENCE, World
+        self.bus = bus
+        self.world = World(scene, REFERENCE, full=True, gui=gui, seed=seed)
+        self.low_level = low_level
+        self.rate = rate
+        self.estopped = threading.Event()
+        self.arm = None
+        self._lock = threading.Lock()
+        if low_level == "motion":
+            from .drivers.twin import TwinArm
+            self.arm = TwinArm(self.world)
+        bus.subscribe(ESTOP, self._on_estop)
+        bus.serve(RPC_SCAN, self.scan)
+        bus.serve(RPC_EXECUTE, self.execute)
+        bus.declare_alive("twin")
+
+    def _on_estop(self, msg: EStop, key):
+        self.estopped.set()
+        if self.arm is not None:
+            self.arm.estop()
+
+    def scan(self, _msg) -> SceneMsg:
+        with self._lock:
+            return SceneMsg.of(self.world.read_scene(), stage="scan", source="ground_truth")
+
+    def execute(self, traj: TrajectoryMsg) -> Status:
+        if self.estopped.is_set():
+            raise Fault("twin: e-stopped; nothing executed")
+        with self._lock:
+            t0 = time.monotonic()
+            if traj.mode == "teleport":
+                i, y, z, theta = traj.target
+                self.world.teleport(int(i), (1.3, y, z), (math.sin(theta / 2), 0, 0, math.cos(theta / 2)))
+                self.world.settle()
+            else:
+                self.arm.execute_msg(traj, on_state=self._publish_state, stop=self.estopped)
+            if self.estopped.is_set():
+                raise Fault("twin: e-stop during execution; the arm stopped")
+            return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
+
+    def _publish_state(self, q, qd, gripper):
+        self.bus.publish(ARM_STATE, ArmState(t=time.time(), q=list(map(float, q)), qd=list(map(float, qd)),
+                                             gripper=float(gripper)))
+
+    def verdict(self, step: int) -> Verdict:
+        heights, counts = self.world.skyline()
+        return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights], step=step)

@@ -1,0 +1,79 @@
+"""A scripted designer written from the task's geometry: what a user without learning builds.
+
+Standing piers of standard blocks (their top is level with the cliff tops) at a spacing the
+deck blocks can span, decks lying end to end from one cliff top to the other, each deck
+resting on two supports. The layout is searched over the number of piers and the order of
+the deck blocks; the one with the largest worst-case support overlap wins. Instructions are
+continuous (the planner takes any pose); `plan()` returns them in build order.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+from ..scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, L, Scene
+from .env import Placement
+
+PIER_W = 2 * BLOCK_HALF_W
+MIN_OVERLAP = 0.012          # a deck end needs this much of its support under it
+CLIFF_OVERHANG = 0.02        # how far the first and last decks reach onto the cliff tops
+FACE_CLEARANCE = 0.004       # piers stand clear of the cliff faces
+DECK_Z = CLIFF_HEIGHT + BLOCK_HALF_W
+
+
+def layout(scene: Scene):
+    """-> (piers [(index, y)], decks [(index, y_centre)], worst overlap) or None."""
+    lo, hi = scene.faces
+    blocks = list(enumerate(scene.blocks))
+    standard = [i for i, b in blocks if abs(b.length - L) < 1e-6]
+    best = None
+    for m in range(0, min(3, len(standard)) + 1):
+        piers = standard[:m]
+        rest = [i for i, _ in blocks if i not in piers]
+        for decks in itertools.permutations(rest, m + 1) if len(rest) > m else ():
+            cand = _fit(scene, lo, hi, piers, decks)
+            if cand and (best is None or cand[2] > best[2]):
+                best = cand
+        if best:
+            return best   # fewest piers first: fewer moves, fewer things to fall over
+    return best
+
+
+def _fit(scene, lo, hi, piers, decks):
+    """Decks end to end starting CLIFF_OVERHANG onto cliff 0; piers under every joint."""
+    lengths = [scene.blocks[i].length for i in decks]
+    start = lo - CLIFF_OVERHANG
+    joints, y = [], start
+    for ln in lengths[:-1]:
+        y += ln
+        joints.append(y)
+    end = y + lengths[-1]
+    if end < hi + MIN_OVERLAP:
+        return None
+    worst = min(CLIFF_OVERHANG, end - hi)
+    for j in joints:                      # a pier centred under each joint carries both ends
+        if not (lo + PIER_W / 2 + FACE_CLEARANCE <= j <= hi - PIER_W / 2 - FACE_CLEARANCE):
+            return None
+        worst = min(worst, PIER_W / 2)
+    ys = [j - ln / 2 for j, ln in zip(joints + [end], lengths)]   # deck centres
+    return [(p, j) for p, j in zip(piers, joints)], list(zip(decks, ys)), worst
+
+
+def plan(scene: Scene) -> list:
+    """Placements in build order (piers, then decks from cliff 0), or [] if no layout fits."""
+    lay = layout(scene)
+    if lay is None:
+        return []
+    piers, decks, _ = lay
+    out = [Placement(i, y, scene.blocks[i].length / 2, math.pi / 2) for i, y in piers]
+    out += [Placement(i, y, DECK_Z + 0.001, 0.0) for i, y in decks]
+    return out
+
+
+def explain_infeasible(scene: Scene) -> str:
+    total = sum(b.length for b in scene.blocks)
+    return (f"no scripted layout: {len(scene.blocks)} blocks totalling {total * 100:.0f} cm cannot deck a "
+            f"{scene.gap * 100:.1f} cm gap with standard-block piers")
+
+
+__all__ = ["plan", "layout", "explain_infeasible", "CLIFF_X"]

@@ -1,0 +1,346 @@
+"""From views (frame + camera pose in the table frame) to a Scene.
+
+Per view: median frame -> marker poses (markers.py) -> table frame; all depth points go
+into one top-down height map of the table (the highest point per 1 mm cell, and which
+cells any view saw). Per marker: the views' poses are fused. Per block: the pose follows
+from the top-face marker (centre 2.5 cm below it); the length from the height map — the
+cells above the table mask (3 cm) in the block's top-face height band, the connected
+region under the marker, its contour approximated (4 vertices expected) and its
+minAreaRect; the rectangle is matched to the marker by nearest centre (< 5 cm) and
+cross-checked with it (width, axis). A confidence in [0, 1] per block combines the
+reprojection error, the depth checks, the footprint check and the views' agreement.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..scene import BLOCK_HALF_W, CLIFF_HALF, Block, Cliff, Scene
+from .camera import Frame, FrameSource, Intrinsics, median_frame
+from .config import PerceptionConfig, PerceptionError
+from .geometry import make_T, matrix_to_quat, yaw_of
+from .markers import MarkerObs, make_detector, observe
+
+DEFAULT_THRESHOLD = 0.5
+
+
+# -- the top-down height map ---------------------------------------------------------------------
+_RAYS: dict = {}
+
+
+def pixel_rays(K: Intrinsics):
+    """(x/z, y/z) of every pixel's ray, distortion removed, flattened (cached per camera)."""
+    if K not in _RAYS:
+        u, v = np.meshgrid(np.arange(K.width, dtype=np.float64), np.arange(K.height, dtype=np.float64))
+        uv = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+        n = cv2.undistortPoints(uv, K.K, K.dist).reshape(-1, 2).astype(np.float32)
+        _RAYS[K] = (np.ascontiguousarray(n[:, 0]), np.ascontiguousarray(n[:, 1]))
+    return _RAYS[K]
+
+
+def table_points(frame: Frame, T_table_cam: np.ndarray) -> np.ndarray:
+    """(N, 3) table-frame points of every pixel with depth."""
+    d = frame.depth.ravel()
+    ok = d > 0
+    rx, ry = pixel_rays(frame.intrinsics)
+    z = d[ok]
+    x, y = rx[ok] * z, ry[ok] * z
+    R, t = T_table_cam[:3, :3].astype(np.float32), T_table_cam[:3, 3].astype(np.float32)
+    return np.stack([R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i] for i in range(3)], axis=1)
+
+
+class HeightMap:
+    """Highest point per cell over the table (NaN: nothing above the mask) and the cells
+    that some view saw at all (to tell a block's end from the edge of the views)."""
+
+    def __init__(self, config: PerceptionConfig, x=(0.5, 1.7), y=(-0.4, 1.6)):
+        self.res, self.x0, self.y0 = config.grid_m, x[0], y[0]
+        self.cameras = []            # (T_table_cam, intrinsics) of the views added
+        self.min_z = config.table_z + config.mask_height
+        self.shape = (int(round((y[1] - y[0]) / self.res)), int(round((x[1] - x[0]) / self.res)))
+        self.top = np.full(self.shape, -np.inf, np.float32)
+        self.seen = np.zeros(self.shape, bool)
+
+    def cell(self, xy):
+        return (int(math.floor((xy[1] - self.y0) / self.res)), int(math.floor((xy[0] - self.x0) / self.res)))
+
+    def xy(self, rows, cols):
+        return np.c_[self.x0 + (np.asarray(cols) + 0.5) * self.res, self.y0 + (np.asarray(rows) + 0.5) * self.res]
+
+    def add(self, P: np.ndarray, T_table_cam=None, K: Intrinsics | None = None):
+        if K is not None:
+            self.cameras.append((T_table_cam, K))
+        r = np.floor((P[:, 1] - self.y0) / self.res).astype(np.int64)
+        c = np.floor((P[:, 0] - self.x0) / self.res).astype(np.int64)
+        ok = (r >= 0) & (r < self.shape[0]) & (c >= 0) & (c < self.shape[1])
+        r, c, z = r[ok], c[ok], P[ok, 2]
+        self.seen[r, c] = True
+        hi = z > self.min_z
+        flat = r[hi] * self.shape[1] + c[hi]
+        np.maximum.at(self.top.reshape(-1), flat, z[hi])
+
+
+@dataclass
+class Footprint:
+    length: float
+    width: float
+    centre: tuple          # table xy
+    yaw: float             # of the long axis (rad, modulo pi)
+    vertices: int          # of the 4-vertex contour approximation
+    truncated: bool        # an end borders cells no view saw: the length is a lower bound
+
+
+def footprint(hmap: HeightMap, centre_xy, top_z: float, config: PerceptionConfig, reach: float = 0.2):
+    """The block's top-down rectangle near centre_xy, from height-map cells in the band of its
+    top face (which separates a block from a cliff it lies on), or None."""
+    rc = hmap.cell(centre_xy)
+    w = int(reach / hmap.res)
+    r0, c0 = max(rc[0] - w, 0), max(rc[1] - w, 0)
+    top = hmap.top[r0:rc[0] + w, c0:rc[1] + w]
+    seen = hmap.seen[r0:rc[0] + w, c0:rc[1] + w]
+    # the top face only: side faces seen at a slant smear outwards with depth noise
+    lo = max(hmap.min_z, top_z - config.face_band)
+    mask = ((top >= lo) & (top <= top_z + config.face_band)).astype(np.uint8)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))   # sampling holes
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=4)
+    if n <= 1:
+        return None
+    here = (rc[0] - r0, rc[1] - c0)
+    best, best_d = None, config.match_xy / hmap.res
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] < 50:
+            continue
+        inside = 0 <= here[0] < labels.shape[0] and 0 <= here[1] < labels.shape[1] and labels[here] == k
+        d = 0.0 if inside else math.hypot(cents[k][0] - here[1], cents[k][1] - here[0])
+        if d < best_d:
+            best, best_d = k, d
+    if best is None:
+        return None
+    comp = (labels == best).astype(np.uint8)
+    contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cnt = max(contours, key=cv2.contourArea)
+    approx = cv2.approxPolyDP(cnt, 0.02 * cv2.arcLength(cnt, True), True)
+    (cx, cy), (a, b), ang = cv2.minAreaRect(cnt.astype(np.float32))
+    # the outermost occupied cells straddle the true edge: their centres are unbiased
+    a, b = a * hmap.res, b * hmap.res
+    yaw = math.radians(ang) + (0.0 if a >= b else math.pi / 2)
+    length, width = max(a, b), min(a, b)
+    centre = (hmap.x0 + (c0 + cx + 0.5) * hmap.res, hmap.y0 + (r0 + cy + 0.5) * hmap.res)
+    return Footprint(length, width, centre, yaw, len(approx),
+                     _truncated(hmap, centre, yaw, length, width, top_z))
+
+
+def in_image(T_table_cam, K: Intrinsics, P, margin=3.0) -> np.ndarray:
+    """Which table-frame points project inside the image (occlusion not considered)."""
+    Tc = np.linalg.inv(T_table_cam)
+    Pc = np.asarray(P, float) @ Tc[:3, :3].T + Tc[:3, 3]
+    z = Pc[:, 2]
+    u = K.fx * Pc[:, 0] / np.where(z > 0, z, 1) + K.cx
+    v = K.fy * Pc[:, 1] / np.where(z > 0, z, 1) + K.cy
+    return (z > 0) & (u >= margin) & (u <= K.width - 1 - margin) & (v >= margin) & (v <= K.height - 1 - margin)
+
+
+def _truncated(hmap: HeightMap, centre, yaw, length, width, top_z) -> bool:
+    """True when an end of the rectangle lies at the edge of every view that could show it:
+    the block may go on beyond. (Cells behind a block are occluded, not out of view, so the
+    test asks the cameras, not the height map.)"""
+    d = np.array([math.cos(yaw), math.sin(yaw)])
+    perp = np.array([-d[1], d[0]])
+    for sign in (-1, 1):
+        ends = [np.r_[np.asarray(centre) + sign * d * (length / 2 + 0.004) + perp * off, top_z]
+                for off in (-width / 2, 0.0, width / 2)]
+        if not any(in_image(T, K, ends).all() for T, K in hmap.cameras):
+            return True
+    return False
+
+
+# -- fusion ----------------------------------------------------------------------------------
+@dataclass
+class Fused:
+    marker_id: int
+    T: np.ndarray                 # table-frame marker pose
+    views: int
+    reproj_px: float              # worst view
+    spread_mm: float              # largest distance of a view's position from the fused one
+    depth: bool                   # every view had depth on the marker
+    ambiguous_views: int = 0
+
+
+def fuse(obs: list) -> Fused:
+    """Chordal mean of the rotations, error-weighted mean of the positions."""
+    Ts = [T for _, T in obs]
+    w = np.array([1.0 / (o.reproj_px ** 2 + 0.05) for o, _ in obs])
+    t = sum(wi * T[:3, 3] for wi, T in zip(w, Ts)) / w.sum()
+    M = sum(wi * T[:3, :3] for wi, T in zip(w, Ts))
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    spread = max(np.linalg.norm(T[:3, 3] - t) for T in Ts) * 1000
+    return Fused(obs[0][0].marker_id, make_T(R, t), len(obs), max(o.reproj_px for o, _ in obs), float(spread),
+                 all(o.depth_points > 0 for o, _ in obs))
+
+
+def confidence(f: Fused, fp: Footprint, fp_ok: bool) -> tuple:
+    """(confidence, reasons): each factor is 1 when its check is clean."""
+    reasons = []
+    c = math.exp(-(f.reproj_px / 2.0) ** 2)
+    if f.reproj_px > 1.0:
+        reasons.append(f"reprojection {f.reproj_px:.2f} px")
+    c *= 1 - 0.15 ** f.views
+    if f.views > 1:
+        c *= math.exp(-(f.spread_mm / 3.0) ** 2)
+        if f.spread_mm > 2:
+            reasons.append(f"views disagree by {f.spread_mm:.1f} mm")
+    if not f.depth:
+        c *= 0.5
+        reasons.append("no depth on the marker")
+    if fp.truncated:
+        c *= 0.4
+        reasons.append("footprint runs out of view (length is a lower bound)")
+    elif not fp_ok:
+        c *= 0.4
+        reasons.append("footprint disagrees with the marker")
+    return c, reasons
+
+
+# -- the scan ----------------------------------------------------------------------------------
+@dataclass
+class ScanResult:
+    scene: Scene
+    views: list = field(default_factory=list)        # per view: marker ids seen
+    timing: dict = field(default_factory=dict)
+
+
+def scan(views, config: PerceptionConfig | None = None, expected_blocks=None) -> Scene:
+    """views: iterable of (FrameSource | Frame, T_table_cam). Returns a Scene with
+    source="perception" and per-block confidence in scene.meta["confidence"]; raises
+    PerceptionError naming markers that no view saw or that stay ambiguous."""
+    return scan_detailed(views, config, expected_blocks).scene
+
+
+def scan_detailed(views, config: PerceptionConfig | None = None, expected_blocks=None) -> ScanResult:
+    cfg = config or PerceptionConfig()
+    detector = make_detector(cfg)
+    hmap = HeightMap(cfg)
+    by_marker: dict = {}
+    seen_per_view, t_read, t_median, t_proc, n_frames = [], 0.0, 0.0, 0.0, 0
+    for src, T_table_cam in views:
+        t0 = time.perf_counter()
+        frames = [src.read() for _ in range(cfg.median_frames)] if isinstance(src, FrameSource) else [src]
+        n_frames += len(frames)
+        t05 = time.perf_counter()
+        frame = median_frame(frames)
+        t1 = time.perf_counter()
+        t_median += t1 - t05
+        obs = observe(frame, detector, cfg)
+        hmap.add(table_points(frame, T_table_cam), T_table_cam, frame.intrinsics)
+        for o in obs:
+            by_marker.setdefault(o.marker_id, []).append((o, T_table_cam @ o.T_cam_marker))
+        seen_per_view.append(sorted(o.marker_id for o in obs))
+        t_read += t05 - t0
+        t_proc += time.perf_counter() - t1
+    t2 = time.perf_counter()
+    scene = _build(by_marker, hmap, cfg, expected_blocks)
+    t_fuse = time.perf_counter() - t2
+    scene.meta["views"] = seen_per_view
+    timing = {"read_s": t_read, "median_s": t_median, "process_s": t_proc, "fuse_s": t_fuse,
+              "frames": n_frames, "views": len(seen_per_view)}
+    scene.meta["timing"] = timing
+    return ScanResult(scene, seen_per_view, timing)
+
+
+def _expected(cfg: PerceptionConfig, by_marker: dict, expected_blocks):
+    exp = expected_blocks if expected_blocks is not None else cfg.expected_blocks
+    if exp is not None:
+        return sorted(exp)
+    seen = [m for m in by_marker if cfg.role(m) and cfg.role(m)[0] == "block"]
+    if not seen:
+        return [cfg.block_marker_base]     # at least one block: "marker 10 (block 0) not seen"
+    return list(range(cfg.block_marker_base, max(seen) + 1))
+
+
+def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blocks) -> Scene:
+    blocks_exp = _expected(cfg, by_marker, expected_blocks)
+    needed = sorted(cfg.cliff_markers) + blocks_exp
+    missing = [m for m in needed if m not in by_marker]
+    fused, ambiguous = {}, []
+    for m in needed:
+        if m in missing:
+            continue
+        good = [(o, T) for o, T in by_marker[m] if not o.ambiguous and o.reproj_px <= cfg.max_reproj_px]
+        if not good:
+            ambiguous.append(m)
+            continue
+        fused[m] = fuse(good)
+        fused[m].ambiguous_views = len(by_marker[m]) - len(good)
+    if missing or ambiguous:
+        parts = [f"{cfg.describe(m)} not seen in any view" for m in missing]
+        parts += [f"{cfg.describe(m)} pose ambiguous or unreliable in all {len(by_marker[m])} views"
+                  for m in ambiguous]
+        raise PerceptionError("; ".join(parts), missing=missing, ambiguous=ambiguous)
+
+    cliffs = []
+    for m, k in sorted(cfg.cliff_markers.items(), key=lambda kv: kv[1]):
+        T = fused[m].T
+        centre = T[:3, 3] - T[:3, 2] * cfg.cliff_marker_depth
+        cliffs.append(Cliff(k, tuple(float(x) for x in centre), (CLIFF_HALF,) * 3, m))
+
+    blocks, conf, details, no_fp = [], {}, {}, []
+    for m in blocks_exp:
+        i = cfg.role(m)[1]
+        f = fused[m]
+        R, pm = f.T[:3, :3], f.T[:3, 3]
+        centre = pm - R[:, 2] * cfg.block_marker_depth
+        fp = footprint(hmap, pm[:2], float(pm[2]), cfg)
+        if fp is None:
+            no_fp.append(m)
+            continue
+        yaw_axis = yaw_of(R) + math.pi / 2          # the long axis is the block's y
+        d_axis = abs(math.remainder(fp.yaw - yaw_axis, math.pi))
+        d_centre = math.hypot(fp.centre[0] - centre[0], fp.centre[1] - centre[1])
+        fp_ok = d_axis < math.radians(5) and d_centre < 0.01 and abs(fp.width - 2 * BLOCK_HALF_W) < 0.008
+        flat = R[2, 2] > math.cos(math.radians(5))
+        if fp_ok and flat and not fp.truncated:
+            # a 10-25 cm rectangle fixes the in-plane angle better than a 4 cm marker
+            w_fp = (fp.length / 0.1) ** 2
+            dyaw = math.remainder(fp.yaw - yaw_axis, math.pi) * w_fp / (w_fp + 1)
+            c, s = math.cos(dyaw), math.sin(dyaw)
+            R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
+            centre[:2] = 0.5 * (centre[:2] + np.asarray(fp.centre))
+        c, reasons = confidence(f, fp, fp_ok)
+        blocks.append(Block(i, float(fp.length), tuple(float(x) for x in centre), matrix_to_quat(R), m))
+        conf[str(i)] = round(c, 3)
+        details[str(i)] = {"marker_id": m, "views": f.views, "reproj_px": round(f.reproj_px, 3),
+                           "spread_mm": round(f.spread_mm, 2), "depth": f.depth,
+                           "footprint": {"length": round(fp.length, 4), "width": round(fp.width, 4),
+                                         "vertices": fp.vertices, "truncated": fp.truncated, "agrees": fp_ok},
+                           "reasons": reasons}
+    if no_fp:
+        raise PerceptionError("; ".join(f"{cfg.describe(m)}: no depth footprint near the marker, its length "
+                                        "cannot be measured" for m in no_fp), missing=no_fp)
+    unknown = sorted(m for m in by_marker if m not in needed)
+    meta = {"confidence": conf, "blocks": details, "unused_markers": unknown,
+            "cliffs": {str(c.id): {"marker_id": c.marker_id, "views": fused[c.marker_id].views,
+                                   "reproj_px": round(fused[c.marker_id].reproj_px, 3)} for c in cliffs}}
+    return Scene(cliffs, blocks, source="perception", meta=meta)
+
+
+def check_confidence(estimate: Scene, threshold: float = DEFAULT_THRESHOLD) -> Scene:
+    """The design stage's gate: raise PerceptionError listing every block whose confidence
+    is below threshold (with why); returns the estimate when all pass."""
+    conf = estimate.meta.get("confidence", {})
+    details = estimate.meta.get("blocks", {})
+    low = []
+    for b in estimate.blocks:
+        c = conf.get(str(b.id))
+        if c is None or c < threshold:
+            why = ", ".join(details.get(str(b.id), {}).get("reasons", [])) or "no confidence recorded"
+            low.append((b.id, b.marker_id, c, why))
+    if low:
+        items = "; ".join(f"block {i} (marker {m}) {'?' if c is None else f'{c:.2f}'}: {why}" for i, m, c, why in low)
+        raise PerceptionError(f"{len(low)} block(s) below confidence {threshold:.2f}: {items}",
+                              low=[i for i, *_ in low])
+    return estimate

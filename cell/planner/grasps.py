@@ -1,0 +1,85 @@
+"""Grasps of a block at its centre (FACTS §7).
+
+The base grasp holds the block top-down across its 5 cm width: the approach (flange z) is
+the block's -z, the fingers close along the block's x, and the long axis (block y) runs
+along the hand's x. The candidates are the base grasp turned about the long axis by
+0/90/180/270 deg, each also with the 180 deg yaw flip (about the approach): the 8 rotations
+that map the block onto itself, so any of them holds the same box the same way and the
+block lands on the same target pose. The flange stands GRASP_DEPTH back from the block
+centre along the approach at the grasp and PRE_GRASP_DEPTH at the pre-grasp.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .frames import inv, rot, trans
+from .motion import CollisionChecker
+from .robot import Robot
+
+GRASP_DEPTH = 0.16        # flange -> block centre at the grasp (pads reach 2 cm past the centre)
+PRE_GRASP_DEPTH = 0.192
+# hand axes in the block frame: x = block y (long axis), y = block x, z = -block z
+BASE_GRASP = np.array([[0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0, 0, 0, 1.0]])
+SYMMETRIES = [rot("y", k * math.pi / 2) @ (rot("z", math.pi) if flip else np.eye(4))
+              for flip in (False, True) for k in range(4)]
+NAMES = [f"{k * 90}{'-flip' if flip else ''}" for flip in (False, True) for k in range(4)]
+MIN_FLANGE_Z = 0.03       # a hand pose with the flange lower than this is inside the table
+
+
+def hand_in_block(k: int, depth: float = GRASP_DEPTH) -> np.ndarray:
+    """Flange pose in the block frame for candidate k (0..7)."""
+    return SYMMETRIES[k] @ trans(z=depth) @ BASE_GRASP
+
+
+@dataclass
+class Grasp:
+    k: int                       # candidate index (0..7)
+    name: str                    # turn about the long axis [deg], "-flip" for the yaw flip
+    block_in_hand: np.ndarray    # block pose in the flange frame at the grasp (held transform)
+    pre: np.ndarray              # world flange poses
+    grasp: np.ndarray
+    q_pre: np.ndarray
+    q_grasp: np.ndarray
+    cost: float                  # joint distance of the pre-grasp from the current joints
+
+
+def grasp_poses(T_block: np.ndarray, k: int) -> tuple:
+    """(pre-grasp, grasp) world flange poses of candidate k for a block at T_block."""
+    return T_block @ hand_in_block(k, PRE_GRASP_DEPTH), T_block @ hand_in_block(k, GRASP_DEPTH)
+
+
+def feasible_grasps(robot: Robot, checker: CollisionChecker, T_block: np.ndarray, q_now,
+                    rng_seed: int = 0, reject: list | None = None) -> list[Grasp]:
+    """The candidates with IK and collision-free pre-grasp and grasp configurations, nearest
+    (pre-grasp joint distance from q_now) first. `reject` collects (name, reason) of the rest."""
+    q_now = np.asarray(q_now, float)
+    out = []
+    for k in range(len(SYMMETRIES)):
+        pre, grasp = grasp_poses(T_block, k)
+        if grasp[2, 3] < MIN_FLANGE_Z or pre[2, 3] < MIN_FLANGE_Z:
+            _note(reject, k, "NO_IK", "hand below the table")
+            continue
+        q_pre = robot.ik(pre, seeds=[q_now], rng=np.random.default_rng(rng_seed + k))
+        if q_pre is None:
+            _note(reject, k, "NO_IK", "pre-grasp")
+            continue
+        q_grasp = robot.ik(grasp, seeds=[q_pre], restarts=8, rng=np.random.default_rng(rng_seed + k))
+        if q_grasp is None:
+            _note(reject, k, "NO_IK", "grasp")
+            continue
+        why = checker.collision(q_pre) or checker.collision(q_grasp)
+        if why:
+            _note(reject, k, "GOAL_IN_COLLISION", why)
+            continue
+        out.append(Grasp(k, NAMES[k], inv(hand_in_block(k)), pre, grasp, q_pre, q_grasp,
+                         float(np.linalg.norm(q_pre - q_now))))
+    out.sort(key=lambda g: g.cost)
+    return out
+
+
+def _note(reject, k, failure, why):
+    if reject is not None:
+        reject.append((NAMES[k], failure, why))

@@ -1,0 +1,307 @@
+"""Collision checking and joint-space paths: a straight line first, then OMPL RRT-Connect.
+
+The collision world is the planning `World(full=True)` of a `Robot`, synced from a `Scene`.
+Collision filter groups keep PyBullet's broadphase to the pairs that matter (robot and held
+block against the table, plane, cliffs and blocks; never obstacle against obstacle), so one
+`performCollisionDetection` + `getContactPoints` answers the environment part of a check.
+Self-collision (the world loads the arm without PyBullet's self-collision flag) is checked
+pair by pair with `getClosestPoints`, only for the pairs whose bounding boxes overlap.
+A held block is the block's own body, moved to the hand (a fixed transform) at every check.
+"""
+from __future__ import annotations
+
+import atexit
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..scene import Scene
+from .failures import Failure, PlanFailure
+from .frames import pos_quat
+from .robot import DOF, Robot
+
+_ompl_quiet = False
+
+
+def _hide_stderr_at_exit():
+    # OMPL's nanobind bindings print "nanobind: leaked ..." at interpreter exit (harmless).
+    try:
+        sys.stderr.flush()
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+    except (OSError, ValueError):
+        pass
+
+
+def _ompl():
+    global _ompl_quiet
+    import ompl.base as ob
+    import ompl.geometric as og
+    import ompl.util as ou
+    if not _ompl_quiet:
+        ou.setLogLevel(ou.LogLevel.LOG_ERROR)
+        atexit.register(_hide_stderr_at_exit)
+        _ompl_quiet = True
+    return ob, og, ou
+
+
+_ompl_seeded = False
+
+
+def _seed_ompl(ou, seed):
+    """OMPL's RNG takes a seed only before its first use in the process (later calls would
+    print an error), so the first planner's seed holds for the whole process."""
+    global _ompl_seeded
+    if not _ompl_seeded:
+        ou.RNG.setSeed(int(seed) + 1)
+        _ompl_seeded = True
+
+
+# Collision groups: obstacles only ever meet the robot and the held block.
+ENV, ROBOT, HELD = 1, 2, 4
+# Non-adjacent link pairs that can touch within the joint limits (3000 random configurations
+# sampled; pairs that never touched, and pairs inside the rigid hand, left out).
+_HAND = ("gripper_base", "left_finger", "right_finger")
+SELF_PAIRS = ([("link_base", b) for b in ("link4", "link5", "link6", "link7", *_HAND)]
+              + [(a, b) for a in ("link1", "link2") for b in ("link5", "link6", "link7", *_HAND)]
+              + [(a, b) for a in ("link3", "link4", "link5") for b in _HAND]
+              + [("link3", "link7"), ("link5", "link7")])
+HAND_LINKS = ("left_finger", "right_finger")     # may touch the held block
+
+
+class CollisionChecker:
+    """`valid(q)`: the arm at q (and the held block, if any) is collision-free."""
+
+    def __init__(self, robot: Robot, robot_margin: float = 0.0, held_tol: float = 0.004):
+        self.robot = robot
+        self.w = robot.world
+        self.p = robot.p
+        self.body = robot.body
+        self.robot_margin = robot_margin      # arm vs anything: any penetration is a collision
+        self.held_tol = held_tol              # held block vs obstacles: resting contact allowed
+        self.held: int | None = None          # block index
+        self._held_pq = None                  # block pose in the flange frame
+        self._off_pairs: list = []
+        self.checks = 0
+        index = dict(robot.link, link_base=-1)
+        self.self_pairs = [(index[a], index[b]) for a, b in SELF_PAIRS]
+        self.links = [-1] + list(range(self.p.getNumJoints(self.body)))
+        for link in self.links:
+            self.p.setCollisionFilterGroupMask(self.body, link, ROBOT, ENV | HELD)
+        self.p.setCollisionFilterPair(self.body, self.w.table, -1, -1, 0)   # the base stands on it
+        self._filter_obstacles()
+
+    # -- scene -----------------------------------------------------------------------------
+    def sync(self, scene: Scene):
+        """Make the planning world hold the scene's cliffs and blocks (poses only)."""
+        self.detach()
+        self.w.load_scene(scene, redraw_restitution=False, recreate=False)
+        self._filter_obstacles()
+
+    def _filter_obstacles(self):
+        for body in [self.w.plane, self.w.table, *self.w.cliffs, *self.w.blocks]:
+            self.p.setCollisionFilterGroupMask(body, -1, ENV, ROBOT | HELD)
+
+    def block_pose(self, i: int):
+        return self.p.getBasePositionAndOrientation(self.w.blocks[i])
+
+    def set_block_pose(self, i: int, pos, quat):
+        self.p.resetBasePositionAndOrientation(self.w.blocks[i], pos, quat)
+
+    # -- the held block --------------------------------------------------------------------
+    def attach(self, i: int, T_flange_block: np.ndarray):
+        """Carry block i at a fixed pose in the flange frame."""
+        self.detach()
+        body = self.w.blocks[i]
+        self.held = i
+        self._held_pq = pos_quat(T_flange_block)
+        self.p.setCollisionFilterGroupMask(body, -1, HELD, ENV | ROBOT)
+        for name in HAND_LINKS:
+            self.p.setCollisionFilterPair(self.body, body, self.robot.link[name], -1, 0)
+            self._off_pairs.append((body, self.robot.link[name]))
+
+    def detach(self, pos=None, quat=None):
+        """Drop the held block (at pos/quat if given: where it was placed)."""
+        if self.held is None:
+            return
+        body = self.w.blocks[self.held]
+        for b, link in self._off_pairs:
+            self.p.setCollisionFilterPair(self.body, b, link, -1, 1)
+        self._off_pairs.clear()
+        self.p.setCollisionFilterGroupMask(body, -1, ENV, ROBOT | HELD)
+        if pos is not None:
+            self.p.resetBasePositionAndOrientation(body, pos, quat)
+        self.held = None
+
+    # -- the check -------------------------------------------------------------------------
+    def valid(self, q) -> bool:
+        return self.collision(q) is None
+
+    def collision(self, q) -> str | None:
+        """None when collision-free, else a short description of the first contact found."""
+        self.checks += 1
+        p, body = self.p, self.body
+        p.resetJointStatesMultiDof(body, self.robot.arm_joints, [[float(v)] for v in q])  # 1 call, ~9 us
+        held = None
+        if self.held is not None:
+            held = self.w.blocks[self.held]
+            fpos, fquat = p.getLinkState(body, self.robot.flange, computeForwardKinematics=True)[4:6]
+            bpos, bquat = p.multiplyTransforms(fpos, fquat, *self._held_pq)
+            p.resetBasePositionAndOrientation(held, bpos, bquat)
+        p.performCollisionDetection()
+        for c in p.getContactPoints(bodyA=body):
+            if c[8] < -self.robot_margin:
+                return f"link {c[3]} vs body {c[2]}"
+        if held is not None:
+            for c in p.getContactPoints(bodyA=held):
+                if c[2] != body and c[8] < -self.held_tol:
+                    return f"held block vs body {c[2]}"
+        return self._self_collision()
+
+    def _self_collision(self) -> str | None:
+        p, body = self.p, self.body
+        boxes = {link: p.getAABB(body, link) for link in self.links}
+        for a, b in self.self_pairs:
+            (alo, ahi), (blo, bhi) = boxes[a], boxes[b]
+            if (alo[0] > bhi[0] or blo[0] > ahi[0] or alo[1] > bhi[1] or blo[1] > ahi[1]
+                    or alo[2] > bhi[2] or blo[2] > ahi[2]):
+                continue
+            for c in p.getClosestPoints(body, body, 0.0, linkIndexA=a, linkIndexB=b):
+                if c[8] < -self.robot_margin:
+                    return f"self: link {a} vs link {b}"
+        return None
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """How hard to look for a path. `time_limit` per RRT-Connect attempt (None: none);
+    `iterations` caps an attempt's iterations (None: none); `resolution` is the largest joint
+    step (rad) between collision checks along a motion."""
+    name: str = "ours"
+    time_limit: float | None = 1.0
+    attempts: int = 2
+    iterations: int | None = None
+    resolution: float = 0.02
+    simplify: bool = True
+
+
+# FACTS §7: straight line, then up to 3 RRT-Connect attempts of 20 iterations, 0.05 rad, no
+# time limit.
+REFERENCE_SETTINGS = PlannerSettings("reference", time_limit=None, attempts=3, iterations=20, resolution=0.05)
+
+
+@dataclass
+class PathResult:
+    path: np.ndarray                  # (n, 7) waypoints, start first
+    method: str                       # straight | rrt
+    time: float
+    checks: int
+    attempts: int = 0
+    info: dict = field(default_factory=dict)
+
+
+class MotionPlanner:
+    """Joint-space paths for the arm under a `CollisionChecker` (held block included)."""
+
+    def __init__(self, checker: CollisionChecker, settings: PlannerSettings = PlannerSettings(),
+                 seed: int = 0):
+        ob, og, ou = _ompl()
+        self.ob, self.og = ob, og
+        self.checker = checker
+        self.settings = settings
+        self.robot = checker.robot
+        _seed_ompl(ou, seed)
+        lim = self.robot.limits
+        self.space = ob.RealVectorStateSpace(DOF)
+        bounds = ob.RealVectorBounds(DOF)
+        for j in range(DOF):
+            bounds.setLow(j, float(lim.lower[j]))
+            bounds.setHigh(j, float(lim.upper[j]))
+        self.space.setBounds(bounds)
+        self.ss = og.SimpleSetup(self.space)
+        self.ss.setStateValidityChecker(self._valid_state)
+        self.si = self.ss.getSpaceInformation()
+        self.si.setStateValidityCheckingResolution(settings.resolution / self.space.getMaximumExtent())
+        self.ss.setPlanner(og.RRTConnect(self.si))
+        self.simplifier = og.PathSimplifier(self.si)
+
+    def _valid_state(self, s) -> bool:
+        return self.checker.valid([s[i] for i in range(DOF)])
+
+    # -- straight lines --------------------------------------------------------------------
+    def motion_valid(self, a, b, resolution: float | None = None) -> bool:
+        """Every state on the joint-space segment a-b, at most `resolution` rad apart, is free
+        (the end points are assumed checked)."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = int(math.ceil(np.max(np.abs(b - a)) / (resolution or self.settings.resolution)))
+        return all(self.checker.valid(a + (b - a) * k / n) for k in range(1, n))
+
+    # -- the query -------------------------------------------------------------------------
+    def plan(self, start, goal) -> PathResult:
+        """A collision-free path start -> goal, or PlanFailure (START_IN_COLLISION,
+        GOAL_IN_COLLISION, NO_PATH_IN_TIME)."""
+        t0, c0 = time.perf_counter(), self.checker.checks
+        start, goal = np.asarray(start, float), np.asarray(goal, float)
+        why = self.checker.collision(start)
+        if why:
+            raise PlanFailure(Failure.START_IN_COLLISION, why)
+        why = self.checker.collision(goal)
+        if why:
+            raise PlanFailure(Failure.GOAL_IN_COLLISION, why)
+        if self.motion_valid(start, goal):
+            return PathResult(np.stack([start, goal]), "straight", time.perf_counter() - t0,
+                              self.checker.checks - c0)
+        st = self.settings
+        for attempt in range(1, st.attempts + 1):
+            path = self._rrt(start, goal)
+            if path is not None:
+                return PathResult(path, "rrt", time.perf_counter() - t0, self.checker.checks - c0, attempt)
+        raise PlanFailure(Failure.NO_PATH_IN_TIME,
+                          f"{st.attempts} RRT-Connect attempts ({st.time_limit} s, {st.iterations} iterations)")
+
+    def _rrt(self, start, goal) -> np.ndarray | None:
+        ob, st = self.ob, self.settings
+        self.ss.clear()
+        a, g = self.space.allocState(), self.space.allocState()
+        for j in range(DOF):
+            a[j], g[j] = float(start[j]), float(goal[j])
+        self.ss.setStartAndGoalStates(a, g)
+        ptc = self._termination()
+        status = self.ss.solve(ptc)
+        if not self.ss.haveExactSolutionPath() or "Exact" not in str(status):
+            return None
+        path = self.ss.getSolutionPath()
+        if st.simplify:   # OMPL's simplification minus its B-spline (it adds many vertices)
+            self.simplifier.reduceVertices(path)
+            self.simplifier.partialShortcutPath(path)
+            self.simplifier.reduceVertices(path)
+        q = np.array([[s[j] for j in range(DOF)] for s in path.getStates()])
+        q[0], q[-1] = start, goal
+        return self._shortcut(q)
+
+    def _termination(self):
+        ob, st = self.ob, self.settings
+        deadline = None if st.time_limit is None else time.perf_counter() + st.time_limit
+        cap = st.iterations
+        count = [0]
+
+        def stop() -> bool:   # called once per RRT-Connect iteration
+            count[0] += 1
+            if cap is not None and count[0] > cap:
+                return True
+            return deadline is not None and time.perf_counter() > deadline
+        return ob.PlannerTerminationCondition(stop)
+
+    def _shortcut(self, q: np.ndarray) -> np.ndarray:
+        """Greedy: from each kept waypoint jump to the farthest one reachable in a line."""
+        out, i = [q[0]], 0
+        while i < len(q) - 1:
+            j = len(q) - 1
+            while j > i + 1 and not self.motion_valid(q[i], q[j]):
+                j -= 1
+            out.append(q[j])
+            i = j
+        return np.stack(out)

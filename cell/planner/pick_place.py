@@ -1,0 +1,221 @@
+"""One instruction -> fetch, close, transfer, release, lift, home (FACTS §7), or a named failure.
+
+For each grasp candidate (nearest pre-grasp first) every hand pose the instruction needs is
+solved before any path is planned: pre-grasp, grasp, lift (LIFT up from the grasp, block in
+hand), pre-place (PRE_PLACE above the place pose: the place descends along -z), place, and
+retreat (RETREAT up from the place, hand open). A candidate failing there costs only IK.
+Then each phase gets a joint path (motion.py), a trajectory (timing.py) and the per-sample
+check; the first candidate that passes everything is the plan. Otherwise the failure of the
+candidate that got furthest is returned, with its phase.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from ..scene import Scene
+from .failures import Failure, PlanFailure
+from .frames import inv, pose, trans
+from .grasps import MIN_FLANGE_Z, Grasp, feasible_grasps
+from .motion import CollisionChecker, MotionPlanner, PlannerSettings
+from .robot import Limits, Robot
+from .timing import DEFAULT_RATE, Trajectory, time_path, validate
+
+PHASES = ("fetch", "close", "transfer", "release", "lift", "home")
+MIN_TARGET_Z = 0.045      # FACTS §7: targets lower than this are raised to it
+LIFT = 0.05               # m up from the grasp before the transfer
+PRE_PLACE = (0.07, 0.05)  # m above the place pose (the lower one near the edge of the reach)
+RETREAT = (0.07, 0.05)    # m up from the place pose after the release
+
+
+@dataclass(frozen=True)
+class Instruction:
+    """Move block `index` (scene order) to a world pose."""
+    index: int
+    pos: tuple
+    quat: tuple
+
+    @classmethod
+    def make(cls, x) -> "Instruction":
+        """From an Instruction, a designer Placement (index, pos, quat) or (index, pos, quat)."""
+        if isinstance(x, Instruction):
+            return x
+        if hasattr(x, "index") and hasattr(x, "pos") and hasattr(x, "quat"):
+            return cls(int(x.index), tuple(x.pos), tuple(x.quat))
+        i, pos, quat = x
+        return cls(int(i), tuple(pos), tuple(quat))
+
+
+class Segment(NamedTuple):
+    name: str                          # a phase name
+    trajectory: Trajectory | None      # None for gripper-only phases
+    gripper: str | None                # "close" | "open" | None
+
+
+@dataclass
+class PlanResult:
+    ok: bool
+    failure: Failure | None = None
+    phase: str | None = None
+    segments: list = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+    instruction: Instruction | None = None
+    block_in_hand: np.ndarray | None = None    # block pose in the flange frame while held
+    detail: str = ""
+
+    @property
+    def duration(self) -> float:
+        return sum(s.trajectory.duration for s in self.segments if s.trajectory is not None)
+
+
+class _Fail(Exception):
+    def __init__(self, phase, failure, detail=""):
+        super().__init__(detail)
+        self.phase, self.failure, self.detail = phase, failure, detail
+
+
+class PickPlacePlanner:
+    """Plans pick-and-place motions on its own planning world (a Robot's World)."""
+
+    def __init__(self, robot: Robot | None = None, settings: PlannerSettings = PlannerSettings(),
+                 limits: Limits | None = None, rate: float = DEFAULT_RATE, seed: int = 0,
+                 max_time: float = 6.0):
+        self.robot = robot or Robot(limits=limits or Limits(), seed=seed)
+        self.limits = limits or self.robot.limits
+        self.checker = CollisionChecker(self.robot)
+        self.motion = MotionPlanner(self.checker, settings, seed)
+        self.settings = settings
+        self.rate = rate
+        self.seed = seed
+        self.max_time = max_time               # over all grasp candidates
+
+    # -- the entry point -------------------------------------------------------------------
+    def plan(self, scene: Scene, instruction, q_start=None) -> PlanResult:
+        t0 = time.perf_counter()
+        c0 = self.checker.checks
+        stats = dict(candidates=0, rejected=[], settings=self.settings.name)
+        try:
+            ins = Instruction.make(instruction)
+        except (TypeError, ValueError) as e:
+            return PlanResult(False, Failure.BAD_INSTRUCTION, "fetch", stats=stats, detail=str(e))
+        if not 0 <= ins.index < len(scene.blocks) or not np.all(np.isfinite([*ins.pos, *ins.quat])):
+            return PlanResult(False, Failure.BAD_INSTRUCTION, "fetch", stats=stats, instruction=ins,
+                              detail=f"block index {ins.index} of {len(scene.blocks)} / non-finite target")
+        if ins.pos[2] < MIN_TARGET_Z:
+            stats["z_raised"] = MIN_TARGET_Z - ins.pos[2]
+            ins = Instruction(ins.index, (ins.pos[0], ins.pos[1], MIN_TARGET_Z), ins.quat)
+        q0 = np.asarray(q_start if q_start is not None else
+                        (scene.joints if scene.joints is not None else self.robot.home_q()), float)
+        self.checker.sync(scene)
+        b = scene.blocks[ins.index]
+        T_block = pose(b.pos, b.quat)
+        rejected = []
+        grasps = feasible_grasps(self.robot, self.checker, T_block, q0, self.seed, rejected)
+        stats["rejected"] = rejected
+        best = _Fail("fetch", Failure(rejected[0][1]) if rejected else Failure.NO_IK,
+                     f"no feasible grasp: {rejected[:3]}")
+        best_tried = False                   # best is still the no-grasp placeholder
+        result = None
+        for g in grasps:
+            if time.perf_counter() - t0 > self.max_time:
+                break
+            stats["candidates"] += 1
+            try:
+                result = self._plan_grasp(scene, ins, g, q0, stats)
+                break
+            except _Fail as f:
+                rejected.append((g.name, f.failure.value, f"{f.phase}: {f.detail}"))
+                if not best_tried or PHASES.index(f.phase) > PHASES.index(best.phase):
+                    best, best_tried = f, True   # the first candidate to get furthest
+        self.checker.sync(scene)      # leave the planning world as the scene says
+        stats["time"] = time.perf_counter() - t0
+        stats["checks"] = self.checker.checks - c0
+        if result is None:
+            return PlanResult(False, best.failure, best.phase, stats=stats, instruction=ins, detail=best.detail)
+        result.stats = stats
+        stats["duration"] = result.duration
+        return result
+
+    # -- one grasp candidate ---------------------------------------------------------------
+    def _ik(self, phase, what, T, seeds, restarts=8):
+        if T[2, 3] < MIN_FLANGE_Z:
+            raise _Fail(phase, Failure.NO_IK, f"{what}: hand below the table")
+        q = self.robot.ik(T, seeds=seeds, restarts=restarts, rng=np.random.default_rng(self.seed))
+        if q is None:
+            raise _Fail(phase, Failure.NO_IK, f"{what}: no IK")
+        return q
+
+    def _ik_up(self, phase, what, T, heights, seed):
+        """IK for T raised by the first of `heights` that has a solution."""
+        for k, h in enumerate(heights):
+            try:
+                return self._ik(phase, what, trans(z=h) @ T, [seed])
+            except _Fail:
+                if k == len(heights) - 1:
+                    raise
+
+    def _free(self, phase, *qs):
+        for q in qs:
+            why = self.checker.collision(q)
+            if why:
+                raise _Fail(phase, Failure.GOAL_IN_COLLISION, why)
+
+    def _plan_grasp(self, scene: Scene, ins: Instruction, g: Grasp, q0, stats) -> PlanResult:
+        ck, i = self.checker, ins.index
+        T_place = pose(ins.pos, ins.quat) @ inv(g.block_in_hand)
+        ti = time.perf_counter()
+        # every configuration first: a candidate that cannot finish costs no planning
+        ck.attach(i, g.block_in_hand)
+        q_lift = self._ik("transfer", "lift", trans(z=LIFT) @ g.grasp, [g.q_grasp])
+        q_place = self._ik("transfer", "place", T_place, [q_lift, g.q_grasp], restarts=32)
+        q_pre = self._ik_up("transfer", "pre-place", T_place, PRE_PLACE, q_place)
+        self._free("transfer", q_lift, q_place, q_pre)
+        ck.detach(ins.pos, ins.quat)
+        q_retreat = self._ik_up("lift", "retreat", T_place, RETREAT, q_place)
+        q_home = self.robot.home_q()
+        self._free("lift", q_retreat)
+        self._free("home", q_home)
+        stats["time_ik"] = stats.get("time_ik", 0.0) + time.perf_counter() - ti
+        # then the paths, in order, each in its own held-block state
+        ck.sync(scene)
+        segs = [Segment("fetch", self._phase("fetch", [q0, g.q_pre, g.q_grasp], stats), None),
+                Segment("close", None, "close")]
+        ck.attach(i, g.block_in_hand)
+        segs.append(Segment("transfer", self._phase("transfer", [g.q_grasp, q_lift, q_pre, q_place], stats), None))
+        segs.append(Segment("release", None, "open"))
+        ck.detach(ins.pos, ins.quat)
+        segs.append(Segment("lift", self._phase("lift", [q_place, q_retreat], stats), None))
+        segs.append(Segment("home", self._phase("home", [q_retreat, q_home], stats), None))
+        stats["grasp"] = g.name
+        return PlanResult(True, None, None, segs, stats, ins, g.block_in_hand)
+
+    def _phase(self, phase, goals, stats) -> Trajectory:
+        """Path through the goals (each leg: straight line or RRT-Connect), timed, checked."""
+        pieces, methods = [np.asarray(goals[0], float)[None]], []
+        tp = time.perf_counter()
+        for a, b in zip(goals[:-1], goals[1:]):
+            try:
+                r = self.motion.plan(a, b)
+            except PlanFailure as e:
+                raise _Fail(phase, e.failure, e.detail) from None
+            pieces.append(r.path[1:])
+            methods.append(r.method)
+        stats.setdefault("methods", {})[phase] = methods
+        tt = time.perf_counter()
+        stats["time_paths"] = stats.get("time_paths", 0.0) + tt - tp
+        try:
+            traj = time_path(np.concatenate(pieces), self.limits, self.rate)
+            validate(traj, self.limits, self.checker)
+        except PlanFailure as e:
+            raise _Fail(phase, e.failure, e.detail) from None
+        stats["time_timing"] = stats.get("time_timing", 0.0) + time.perf_counter() - tt
+        return traj
+
+
+def plan_pick_place(scene: Scene, instruction, planner: PickPlacePlanner | None = None, **kw) -> PlanResult:
+    """One-shot convenience: a fresh planner unless one is given."""
+    return (planner or PickPlacePlanner(**kw)).plan(scene, instruction)
+

@@ -1,0 +1,231 @@
+"""The twin's RealSense D435: colour and depth rendered from a `World`, ArUco markers on the
+block top faces and cliff tops, a noise model, and the scan viewpoints.
+
+Markers are thin visual-only quads (an OBJ with UVs, textured with a marker made by
+cv2.aruco.generateImageMarker) that follow their block at every render: a box visual would
+put the texture on all six faces, and separate bodies leave the physics world untouched
+(no collision shape, no mass). The quad covers the 5 cm top face: the 4 cm marker plus a
+white quiet zone. Marker frame = block frame (x across, y along the long axis, z up).
+
+Rendering uses a projection matrix built from the intrinsics (OpenCV pixel-centre
+convention), so a marker corner lands where cv2.projectPoints puts it.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import quiet_import
+from ..perception.camera import D435_COLOUR, ArraySource, Intrinsics, SoftwareDeviceSource
+from ..perception.config import PerceptionConfig
+from ..perception.geometry import from_pos_quat, inv, look_at, make_T, matrix_to_quat
+from ..scene import BLOCK_HALF_W, ROBOT_BASE
+
+p = quiet_import("pybullet")
+
+NEAR, FAR = 0.05, 3.0
+QUAD_LIFT = 1e-4           # quads float 0.1 mm above the face (no z-fighting)
+FACE = 2 * BLOCK_HALF_W    # the textured quad covers the 5 cm top face
+
+
+@dataclass
+class Noise:
+    """Camera imperfections. Depth noise grows with the square of the distance (stereo)."""
+    depth_sigma: float = 0.001      # metres of depth noise at 0.5 m
+    depth_dropout: float = 0.002    # fraction of pixels without depth
+    blur_px: float = 0.7            # Gaussian blur sigma of the colour image (optics)
+    colour_sigma: float = 2.0       # colour noise, 8-bit levels
+    exposure: float = 1.0           # brightness gain (saturates at 255)
+
+    @classmethod
+    def none(cls) -> "Noise":
+        return cls(0.0, 0.0, 0.0, 0.0, 1.0)
+
+
+def scan_poses(frame: str = "table") -> list:
+    """The four scan viewpoints as 4x4 camera poses (OpenCV camera axes) in the table frame
+    (frame="base": the robot base frame).
+
+    The reference scanned from (350, +-250/+-450, 380) mm in its base frame, looking
+    straight down; from there a D435 sees neither the x = 0.9 slot row and the cliff tops at
+    once nor the 25 cm blocks whole. Here the camera sits 62 cm above the table behind the
+    slot rows (x 0.8, 0.64 m from the shoulder: in reach) and pitches ~30 deg towards the
+    cliffs with the wide image axis along x: each view spans the slot rows and the cliff tops,
+    two views per side of the valley cover every slot block's footprint and every possible
+    cliff marker (cliff centres lie in y [0.025, 0.525] and [0.675, 1.175]) with >= 40 px of
+    margin; the outer views turn 5 cm outwards for the ends of the y = 0 / 1.2 blocks.
+    """
+    poses = []
+    for y, ty in ((0.07, 0.02), (0.36, 0.36), (0.84, 0.84), (1.13, 1.18)):
+        poses.append(look_at((0.80, y, 0.62), (1.15, ty, 0.0), up=(0, 1, 0)))
+    if frame == "base":
+        return [make_T(t=-np.asarray(ROBOT_BASE)) @ T for T in poses]
+    if frame != "table":
+        raise ValueError(f"scan_poses: frame must be 'table' or 'base', got {frame!r}")
+    return poses
+
+
+def projection_matrix(K: Intrinsics, near=NEAR, far=FAR) -> list:
+    """OpenGL projection (column-major, as pybullet wants) for OpenCV intrinsics. PyBullet's
+    TinyRenderer samples pixel (u, v) at window coordinates (u, H - 1 - v) (measured: the
+    centroid of a rendered square lands on its projection), hence the +1 in y."""
+    w, h = K.width, K.height
+    P = np.array([[2 * K.fx / w, 0, 1 - 2 * K.cx / w, 0],
+                  [0, 2 * K.fy / h, 2 * (K.cy + 1) / h - 1, 0],
+                  [0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+                  [0, 0, -1, 0]])
+    return P.T.ravel().tolist()
+
+
+def view_matrix(T_world_cam) -> list:
+    """OpenGL view matrix (column-major) for an OpenCV-axes camera pose."""
+    gl_from_cv = np.diag([1.0, -1.0, -1.0, 1.0])
+    return (gl_from_cv @ inv(T_world_cam)).T.ravel().tolist()
+
+
+def marker_texture(dictionary: str, marker_id: int, marker_size: float, face: float, px_per_cell: int = 24):
+    """RGB marker image with a white margin so that the marker spans marker_size of face."""
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    cells = d.markerSize + 2
+    side = cells * px_per_cell
+    m = cv2.aruco.generateImageMarker(d, int(marker_id), side)
+    total = int(round(side * face / marker_size))
+    pad = (total - side) // 2
+    img = np.full((side + 2 * pad, side + 2 * pad), 255, np.uint8)
+    img[pad:pad + side, pad:pad + side] = m
+    return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+
+
+class TwinCamera:
+    """Renders a World from camera poses; frames come out noisy, optionally through a
+    pyrealsense2 software device."""
+
+    def __init__(self, world, intrinsics: Intrinsics = D435_COLOUR, noise: Noise | None = None,
+                 config: PerceptionConfig | None = None, seed: int = 0):
+        self.world, self.K = world, intrinsics
+        self.noise = Noise() if noise is None else noise
+        self.config = config or PerceptionConfig()
+        self.rng = np.random.default_rng(seed)
+        self._tmp = tempfile.TemporaryDirectory(prefix="cell-twin-camera-")
+        self._quad = self._write_quad(FACE / 2)
+        self._tex: dict = {}
+        self._quads: dict = {}        # marker id -> quad body
+        self._covered: set = set()
+
+    # -- markers -----------------------------------------------------------------------------
+    def _write_quad(self, s):
+        path = os.path.join(self._tmp.name, "quad.obj")
+        with open(path, "w") as f:   # UVs such that the marker image is upright along local +y
+            f.write(f"v {-s} {-s} 0\nv {s} {-s} 0\nv {s} {s} 0\nv {-s} {s} 0\n"
+                    "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvn 0 0 1\n"
+                    "f 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n")
+        return path
+
+    def _texture(self, marker_id):
+        if marker_id not in self._tex:
+            if marker_id is None:
+                img = np.full((64, 64, 3), 255, np.uint8)
+            else:
+                img = marker_texture(self.config.dictionary, marker_id, self.config.marker_size, FACE)
+            path = os.path.join(self._tmp.name, f"marker-{marker_id}.png")
+            cv2.imwrite(path, img[..., ::-1])
+            self._tex[marker_id] = self.world.p.loadTexture(path)
+        return self._tex[marker_id]
+
+    def _quad_body(self, marker_id):
+        if marker_id not in self._quads:
+            wp = self.world.p
+            vis = wp.createVisualShape(p.GEOM_MESH, fileName=self._quad)
+            body = wp.createMultiBody(0, -1, vis, (0, 0, -5), (0, 0, 0, 1))
+            wp.changeVisualShape(body, -1, textureUniqueId=self._texture(marker_id), rgbaColor=(1, 1, 1, 1))
+            self._quads[marker_id] = body
+        return self._quads[marker_id]
+
+    def cover(self, marker_id, covered: bool = True):
+        """Hide a marker under a blank sticker (tests: a marker that cannot be seen)."""
+        body = self._quad_body(marker_id)
+        tex = self._texture(None) if covered else self._texture(marker_id)
+        self.world.p.changeVisualShape(body, -1, textureUniqueId=tex)
+        (self._covered.add if covered else self._covered.discard)(marker_id)
+
+    def markers(self):
+        """(marker id, T_table_marker) of every marker in the world now."""
+        w, out = self.world, []
+        for k, body in enumerate(w.cliffs):
+            if w.cliff_markers[k] is not None:
+                pos, quat = w.p.getBasePositionAndOrientation(body)
+                out.append((w.cliff_markers[k], from_pos_quat(pos, quat) @ make_T(t=(0, 0, w.cliff_half[k][2]))))
+        for i, body in enumerate(w.blocks):
+            if w.marker_ids[i] is not None:
+                pos, quat = w.p.getBasePositionAndOrientation(body)
+                out.append((w.marker_ids[i], from_pos_quat(pos, quat) @ make_T(t=(0, 0, BLOCK_HALF_W))))
+        return out
+
+    def _sync_markers(self):
+        live = set()
+        for mid, T in self.markers():
+            body = self._quad_body(mid)
+            pos = T[:3, 3] + T[:3, 2] * QUAD_LIFT
+            self.world.p.resetBasePositionAndOrientation(body, pos.tolist(), matrix_to_quat(T[:3, :3]))
+            live.add(mid)
+        for mid, body in self._quads.items():   # markers of removed blocks go under the floor
+            if mid not in live:
+                self.world.p.resetBasePositionAndOrientation(body, (0, 0, -5), (0, 0, 0, 1))
+
+    # -- images ------------------------------------------------------------------------------
+    def render(self, T_table_cam):
+        """Clean (rgb uint8 HxWx3, depth float32 metres HxW) seen from T_table_cam."""
+        self._sync_markers()
+        K = self.K
+        _, _, rgba, zbuf, _ = self.world.p.getCameraImage(
+            K.width, K.height, view_matrix(T_table_cam), projection_matrix(K), renderer=p.ER_TINY_RENDERER)
+        rgb = np.asarray(rgba, np.uint8).reshape(K.height, K.width, 4)[..., :3].copy()
+        z = np.asarray(zbuf, np.float64).reshape(K.height, K.width)
+        depth = FAR * NEAR / (FAR - (FAR - NEAR) * z)
+        depth[z >= 1.0] = 0.0        # nothing there: no depth, as a real camera
+        return rgb, depth.astype(np.float32)
+
+    def noisy(self, rgb, depth):
+        """One noisy frame from a clean render (fresh noise at every call)."""
+        n, rng = self.noise, self.rng
+        img = rgb.astype(np.float32) * n.exposure
+        if n.blur_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), n.blur_px)
+        if n.colour_sigma > 0:
+            img += rng.normal(0, n.colour_sigma, img.shape).astype(np.float32)
+        out_rgb = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        d = depth.astype(np.float32)
+        if n.depth_sigma > 0:
+            d = d + rng.normal(0, 1, d.shape).astype(np.float32) * np.float32(n.depth_sigma) * (d / 0.5) ** 2
+        if n.depth_dropout > 0:
+            d[rng.random(d.shape) < n.depth_dropout] = 0.0
+        d[depth <= 0] = 0.0
+        return out_rgb, d
+
+    def source(self, T_table_cam, realsense: bool = True, render=None):
+        """A FrameSource looking from T_table_cam: one render, fresh noise per read. With
+        realsense=True the frames go through a pyrealsense2 software device."""
+        clean = render if render is not None else self.render(T_table_cam)
+
+        def provider():
+            return self.noisy(*clean)
+        if realsense:
+            return SoftwareDeviceSource(self.K, provider)
+        return ArraySource(self.K, provider)
+
+    def close(self):
+        self._tmp.cleanup()
+
+
+def hand_pose_to_camera(T_base_gripper, T_gripper_cam):
+    """Camera pose in the table frame for an arm pose (gripper in the base frame)."""
+    return make_T(t=np.asarray(ROBOT_BASE)) @ T_base_gripper @ T_gripper_cam
+
+
+def angle_from_vertical_deg(T) -> float:
+    return math.degrees(math.acos(-T[2, 2]))

@@ -1,0 +1,55 @@
+"""`cell build`: scan -> design -> plan -> execute -> verify, in the twin or on the xArm.
+
+Exit codes: 0 built and verified, 1 finished but not verified, 2 bad input, 3 fault/abort.
+"""
+from __future__ import annotations
+
+import os
+
+from ..errors import UsageError
+from ..paths import DEFAULT_POLICY, DEFAULT_TELEPORT_POLICY, OUT
+from .common import add_task_args, scene_from_args
+
+
+def add_args(p):
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--twin", action="store_true", help="build in the PyBullet twin (default)")
+    where.add_argument("--arm", choices=["xarm"], help="build on a real arm")
+    p.add_argument("--ip", help="the arm's controller address (with --arm xarm)")
+    add_task_args(p)
+    p.add_argument("--policy", help=f"policy folder (default {DEFAULT_POLICY.name}, else {DEFAULT_TELEPORT_POLICY.name})")
+    p.add_argument("--out", help="recording file (.mcap)")
+    p.add_argument("--png", help="render of the finished build (default out/build-SEED.png)")
+    p.add_argument("--low-level", choices=["teleport", "motion"], default="motion",
+                   help="carry instructions out by motion planning (default) or by teleport")
+    p.add_argument("--designer", choices=["policy", "scripted"], default="policy",
+                   help="the learned policy (default) or the scripted geometric baseline")
+    p.add_argument("--gui", action="store_true")
+    p.add_argument("--yes", action="store_true", help="do not ask the operator to confirm motion on hardware")
+    p.add_argument("--speed", type=float, default=0.3, help="speed scale on hardware (0-1]")
+
+
+def default_policy(arg) -> str:
+    if arg:
+        return arg
+    return str(DEFAULT_POLICY if (DEFAULT_POLICY / "policy.json").exists() else DEFAULT_TELEPORT_POLICY)
+
+
+def run(args) -> int:
+    if args.arm and not args.ip:
+        raise UsageError("--arm xarm needs --ip ADDRESS")
+    if not 0 < args.speed <= 1:
+        raise UsageError(f"--speed: must be within (0, 1], got {args.speed}")
+    if args.out and not args.out.endswith(".mcap"):
+        raise UsageError(f"--out: a recording must end in .mcap, got {args.out}")
+    scene = scene_from_args(args)
+    from ..build import run_build
+    result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,
+                       low_level=args.low_level, out=args.out, gui=args.gui, seed=args.seed,
+                       yes=args.yes, speed=args.speed, designer=args.designer)
+    png = args.png or str(OUT / f"build-{args.seed}.png")
+    os.makedirs(os.path.dirname(os.path.abspath(png)), exist_ok=True)
+    result.save_render(png)
+    print(result.summary())
+    print(f"render: {png}")
+    return 0 if result.verified else 1

@@ -1,0 +1,160 @@
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+from mcap.reader import make_reader
+
+from cell.bus import Bus
+from cell.cli import main
+from cell.messages import ArmCommand, ArmState, Instruction, LogMsg, SceneMsg, Status, Verdict
+from cell.recorder import Recorder, recording_path
+from cell.replay import read_recording, replay_in_twin
+from cell.scene import make_scene
+
+SCENE = make_scene([0.20, 0.14, 0.24], 0.25)
+
+
+def _record_a_run(path):
+    """A short fake run over two sessions, recorded on the second."""
+    a, b = Bus.pair()
+    try:
+        rec = Recorder(b, path, run={"task": SCENE.to_dict(), "seed": 11, "policy": {"name": "test"}}).start()
+        assert a.wait_matching("status")
+        token = a.declare_alive("designer")
+        a.publish("status", Status(stage="scan", step=0))
+        a.publish("scene", SceneMsg.of(SCENE, stage="scan"))
+        a.publish("status", Status(stage="design", step=1))
+        a.publish("instruction", Instruction(block_id=2, index=2, y=0.6, z=0.27, theta=0.0, step=1))
+        for i in range(50):
+            a.publish("arm/state", ArmState(t=time.time(), q=[0.01 * i] * 7))
+        a.publish("log", LogMsg(level="warning", text="slow plan", source="planner"))
+        a.publish("verdict", Verdict(success=True, skyline=[0.26] * 5, step=1))
+        rec.record_transforms([("link1", (0.7, 0.6, 0.27), (0, 0, 0, 1))])
+        rec.record_image(b"\x89PNG\r\n\x1a\n fake", fmt="png")
+        _until(lambda: rec.count >= 56)
+        token.undeclare()
+        _until(lambda: rec.count >= 58)   # 56 messages + the token seen and gone
+        rec.close()
+        return rec
+    finally:
+        b.close()
+        a.close()
+
+
+def _until(pred, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not pred():
+        time.sleep(0.02)
+
+
+def test_recorder_writes_a_readable_mcap_with_foxglove_schemas(tmp_path):
+    path = tmp_path / "run.mcap"
+    rec = _record_a_run(path)
+    assert rec.count >= 58
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        names = {s.name: s.encoding for s in summary.schemas.values()}
+        assert names["foxglove.SceneUpdate"] == "protobuf"
+        for n in ("foxglove.Log", "foxglove.FrameTransform", "foxglove.CompressedImage"):
+            assert names[n] == "protobuf"
+        assert names["cell.Instruction"] == "jsonschema"
+        topics = {c.topic: c.message_encoding for c in summary.channels.values()}
+        assert topics["cell/cell0/arm/state"] == "json" and topics["/scene"] == "protobuf"
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["run"]["seed"]) == 11
+        assert "python" in json.loads(meta["run"]["versions"])
+        n = sum(1 for _ in reader.iter_messages())
+    r = read_recording(path)
+    assert r.complete and r.problem is None and sum(r.channels.values()) == n
+    assert r.run["seed"] == 11 and r.run["policy"] == {"name": "test"}
+    assert r.initial_scene.to_json() == SCENE.to_json()
+    assert len(r.of(ArmState)) == 50
+    assert [m.msg.stage for m in r.of(Status)] == ["scan", "design"]
+    assert r.channels["/scene"] == 2          # the scene and the planned placement
+
+
+def test_recording_names():
+    p = recording_path("cell7")
+    assert p.parent.name == "recordings" and p.name.endswith("-cell7.mcap") and len(p.name) == len("20260101-120000-cell7.mcap")
+
+
+def test_replay_verb(tmp_path, capsys):
+    path = tmp_path / "run.mcap"
+    _record_a_run(path)
+    assert main(["replay", str(path), "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    s = json.loads(out[-1])
+    assert s["stages"] == ["scan", "design"] and s["final_verdict"] == {"success": True, "step": 1}
+    assert s["channels"]["cell/cell0/arm/state"] == 50
+    assert [e["kind"] for e in s["timeline"]][:4] == ["status", "status", "instruction", "log"]
+    assert any("designer is gone" in e["text"] for e in s["timeline"])
+    assert any(line.startswith("timeline:") for line in out)
+
+
+def test_replay_bad_files(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "missing.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such file" in err[0]
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello, not an mcap file at all")
+    assert main(["replay", str(junk)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"cell: error: replay: {junk} is not an MCAP recording"]
+
+
+def test_killed_recorder_leaves_a_readable_file(tmp_path, child, capsys):
+    path = tmp_path / "killed.mcap"
+    proc, line = child("record", str(path))
+    written = int(line.split()[1])
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    r = read_recording(path)
+    assert not r.complete and r.problem == "truncated"
+    assert len(r.of(ArmState)) >= written, (len(r.of(ArmState)), written)
+    assert r.run["seed"] == 7 and r.initial_scene is not None
+    print(f"\nkilled recorder: {len(r.of(ArmState))} arm states read back ({written} written before 'ready')")
+    # cut mid-chunk as well: the chunks before the cut still read
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    assert 0 < len(read_recording(cut).of(ArmState)) < len(r.of(ArmState))
+    capsys.readouterr()
+    assert main(["replay", str(cut), "--limit", "0"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("note:") and "truncated" in out[0]
+
+
+def test_recorder_is_thread_safe(tmp_path):
+    path = tmp_path / "threads.mcap"
+    rec = Recorder(path=path, flush_s=0.05)
+
+    def writer(k):
+        for i in range(500):
+            rec.write(ArmState(t=float(i), q=[float(k)] * 7), f"cell/cell0/arm{k}/state")
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rec.close()
+    r = read_recording(path)
+    assert r.complete and sum(r.channels.values()) == 2000
+
+
+def test_replay_in_twin(tmp_path):
+    from cell.sim_twin.world import HOME_JOINTS
+    path = tmp_path / "twin.mcap"
+    rec = Recorder(path=path)
+    t0 = time.time_ns()
+    rec.write(SceneMsg.of(SCENE, stage="scan"), t_ns=t0)
+    for i in range(20):
+        rec.write(ArmCommand(q=list(HOME_JOINTS), seq=i), t_ns=t0 + i * 10_000_000)
+    rec.write(SceneMsg.of(SCENE, stage="verify"), t_ns=t0 + 300_000_000)
+    rec.close()
+    res = replay_in_twin(read_recording(path))
+    assert res["commands"] == 20 and res["steps"] >= 20
+    assert res["max_divergence_cm"] < 1.0, res
