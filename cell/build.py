@@ -49,7 +49,7 @@ def live_display(stage, step, elapsed, detail):
 def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = None, low_level: str = "motion",
               out: str | None = None, gui: bool = False, seed: int = 0, yes: bool = False, speed: float = 0.3,
               designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
-              display=live_display, bus=None, record: bool = True) -> BuildResult:
+              display=live_display, bus=None, record: bool = True, max_steps: int = 30) -> BuildResult:
     from .bus import Bus
     from .components import DesignerService, PlannerService, TwinService
     from .designer.policy_file import read_card
@@ -58,7 +58,6 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
     if arm != "twin":
         raise UsageError("--arm xarm: the xArm driver is not available in this version")
     card = read_card(policy) if designer == "policy" else {"name": "scripted"}
-    own_bus = bus is None
     bus = bus or Bus.open(config)
     rec = None
     try:
@@ -74,7 +73,7 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             services.append(PlannerService(bus, low_level=low_level, seed=seed))
         if "designer" in serve_local:
             services.append(DesignerService(bus, policy, scripted=(designer == "scripted")))
-        ctl = Controller(bus, display=display)
+        ctl = Controller(bus, display=display, max_steps=max_steps)
         report = ctl.run()
         if display and sys.stderr.isatty():
             print(file=sys.stderr)
@@ -88,5 +87,4 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
         if rec:
             time.sleep(0.2)        # let the last messages arrive
             rec.close()
-        if own_bus:
-            bus.close()
+        bus.close()

@@ -44,6 +44,8 @@ class TaskConfig:
     hard_ratio: dict = field(default_factory=lambda: {3: 0.01, 5: 0.01, 7: 0.01})
     gap_range: tuple | None = None        # overrides the N-dependent range when set (metres)
     shift: float = 0.1                    # valley centre drawn from 0.6 +- shift
+    scenes: tuple = ()                    # recorded tasks (Scenes) to mix in ...
+    mix: float = 0.0                      # ... with this probability per fresh reset
 
 
 def sample_lengths(rng: np.random.Generator, n: int, discrete: bool = False) -> list:
@@ -73,6 +75,8 @@ def sample_gap(rng: np.random.Generator, n: int, cfg: TaskConfig) -> float:
 
 def sample_task(rng: np.random.Generator, cfg: TaskConfig | None = None, n: int | None = None) -> Scene:
     cfg = cfg or TaskConfig()
+    if cfg.scenes and cfg.mix > 0 and rng.random() < cfg.mix:
+        return cfg.scenes[int(rng.integers(len(cfg.scenes)))].copy()
     n = int(rng.choice(cfg.n_choices)) if n is None else n
     gap = sample_gap(rng, n, cfg)
     lengths = sample_lengths(rng, n, cfg.discrete)

@@ -37,6 +37,8 @@ def add_args(p):
     p.add_argument("--release-sigma", type=float, default=0.0, help="random release force sigma [N] in the twin")
     p.add_argument("--no-twin", action="store_true", help="skip the twin execution")
     p.add_argument("--no-reference", action="store_true", help="skip the reference planner settings")
+    p.add_argument("--grasp-offsets", default="0", help="comma-separated grasp offsets along the block's long "
+                   "axis [m] for our planner (0 = the reference's centre grasp), e.g. 0,0.04,-0.04,0.07,-0.07")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -144,7 +146,12 @@ def run(args) -> int:
     t_start = time.perf_counter()
     cases = make_instructions(args.instructions, args.seed)
     robot = Robot(seed=args.seed)
-    ours = PickPlacePlanner(robot, PlannerSettings(time_limit=args.time_limit), rate=args.rate, seed=args.seed)
+    try:
+        offsets = tuple(float(x) for x in str(args.grasp_offsets).split(","))
+    except ValueError:
+        raise UsageError(f"--grasp-offsets: not a list of numbers: {args.grasp_offsets}") from None
+    ours = PickPlacePlanner(robot, PlannerSettings(time_limit=args.time_limit), rate=args.rate, seed=args.seed,
+                            grasp_offsets=offsets)
     ref = None if args.no_reference else PickPlacePlanner(robot, REFERENCE_SETTINGS, rate=args.rate, seed=args.seed)
     arm = None if args.no_twin else TwinArm(release_sigma=args.release_sigma, seed=args.seed, home=robot.home_q())
     res_ours, res_ref, errs, exec_fail = [], [], [], {}
@@ -191,7 +198,8 @@ def run(args) -> int:
             if w:
                 report[f"twin_within_1cm_3deg_{k}"] = round(float(np.mean(w)), 4)
         arm.close()
-    report["ours_settings"] = f"straight, then RRT-Connect {args.time_limit} s x {ours.settings.attempts}, 0.02 rad"
+    report["ours_settings"] = (f"straight, then RRT-Connect {args.time_limit} s x {ours.settings.attempts}, 0.02 rad, "
+                               f"grasp offsets {list(offsets)}")
     report["ref_settings"] = "straight, then RRT-Connect 20 iterations x 3, 0.05 rad, no time limit"
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     robot.world.close()

@@ -62,6 +62,8 @@ class TrainConfig:
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
     checkpoint_every_s: float = 300.0
+    recordings: str | None = None        # folder of .mcap runs to learn from (offline retraining)
+    mix: float = 0.5                     # probability of a recorded task at a fresh reset
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -94,6 +96,9 @@ class Trainer:
         self.store = PMRStore(cfg.pmr_capacity, mode=cfg.pmr, seed=cfg.seed,
                               aux_error_fn=self._aux_error if cfg.pmr == "aux" else None)
         self.hard_ratio = {n: 0.01 for n in cfg.n_choices}
+        self.recorded = None
+        if cfg.recordings:
+            self._load_recordings(cfg.recordings)
         self.recent = {n: collections.deque(maxlen=100) for n in cfg.n_choices}
         self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
         self.iter = 0
@@ -114,7 +119,19 @@ class Trainer:
             self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed)
 
     def _task_cfg(self) -> TaskConfig:
-        return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio))
+        scenes = tuple(self.recorded_tasks) if self.recorded else ()
+        return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio),
+                          scenes=scenes, mix=self.cfg.mix if scenes else 0.0)
+
+    def _load_recordings(self, folder):
+        """Recorded initial scenes become tasks; scenes right before a failure seed the PMR
+        store at the highest priority a TD error can have (1, by the clipping)."""
+        from .recorded import as_task, load_recordings, restart_items
+        self.recorded = load_recordings(folder)
+        self.recorded_tasks = [as_task(s) for s in self.recorded.tasks]
+        if self.recorded.restarts and self.cfg.pmr != "none":
+            states, obs, sky, gaps, ns = restart_items(self.recorded.restarts, self.cfg.seed)
+            self.store.add_restart_states(states, obs, sky, gaps, ns, priority=1.0)
 
     def close(self):
         if self.venv:

@@ -29,57 +29,65 @@ NAMES = [f"{k * 90}{'-flip' if flip else ''}" for flip in (False, True) for k in
 MIN_FLANGE_Z = 0.03       # a hand pose with the flange lower than this is inside the table
 
 
-def hand_in_block(k: int, depth: float = GRASP_DEPTH) -> np.ndarray:
-    """Flange pose in the block frame for candidate k (0..7)."""
-    return SYMMETRIES[k] @ trans(z=depth) @ BASE_GRASP
+def hand_in_block(k: int, depth: float = GRASP_DEPTH, offset: float = 0.0) -> np.ndarray:
+    """Flange pose in the block frame for candidate k (0..7), `offset` m along the long axis
+    from the centre."""
+    return trans(y=offset) @ SYMMETRIES[k] @ trans(z=depth) @ BASE_GRASP
 
 
 @dataclass
 class Grasp:
     k: int                       # candidate index (0..7)
-    name: str                    # turn about the long axis [deg], "-flip" for the yaw flip
+    name: str                    # turn about the long axis [deg], "-flip" for the yaw flip,
+                                 # "@+0.05" for a grasp off the centre
     block_in_hand: np.ndarray    # block pose in the flange frame at the grasp (held transform)
     pre: np.ndarray              # world flange poses
     grasp: np.ndarray
     q_pre: np.ndarray
     q_grasp: np.ndarray
     cost: float                  # joint distance of the pre-grasp from the current joints
+    offset: float = 0.0
 
 
-def grasp_poses(T_block: np.ndarray, k: int) -> tuple:
+def grasp_poses(T_block: np.ndarray, k: int, offset: float = 0.0) -> tuple:
     """(pre-grasp, grasp) world flange poses of candidate k for a block at T_block."""
-    return T_block @ hand_in_block(k, PRE_GRASP_DEPTH), T_block @ hand_in_block(k, GRASP_DEPTH)
+    return (T_block @ hand_in_block(k, PRE_GRASP_DEPTH, offset),
+            T_block @ hand_in_block(k, GRASP_DEPTH, offset))
 
 
 def feasible_grasps(robot: Robot, checker: CollisionChecker, T_block: np.ndarray, q_now,
-                    rng_seed: int = 0, reject: list | None = None) -> list[Grasp]:
-    """The candidates with IK and collision-free pre-grasp and grasp configurations, nearest
-    (pre-grasp joint distance from q_now) first. `reject` collects (name, reason) of the rest."""
+                    rng_seed: int = 0, reject: list | None = None, offsets=(0.0,)) -> list[Grasp]:
+    """The candidates with IK and collision-free pre-grasp and grasp configurations: the
+    centre grasps first, each offset group nearest (pre-grasp joint distance from q_now)
+    first. `reject` collects (name, failure, reason) of the rest."""
     q_now = np.asarray(q_now, float)
     out = []
-    for k in range(len(SYMMETRIES)):
-        pre, grasp = grasp_poses(T_block, k)
-        if grasp[2, 3] < MIN_FLANGE_Z or pre[2, 3] < MIN_FLANGE_Z:
-            _note(reject, k, "NO_IK", "hand below the table")
-            continue
-        q_pre = robot.ik(pre, seeds=[q_now], rng=np.random.default_rng(rng_seed + k))
-        if q_pre is None:
-            _note(reject, k, "NO_IK", "pre-grasp")
-            continue
-        q_grasp = robot.ik(grasp, seeds=[q_pre], restarts=8, rng=np.random.default_rng(rng_seed + k))
-        if q_grasp is None:
-            _note(reject, k, "NO_IK", "grasp")
-            continue
-        why = checker.collision(q_pre) or checker.collision(q_grasp)
-        if why:
-            _note(reject, k, "GOAL_IN_COLLISION", why)
-            continue
-        out.append(Grasp(k, NAMES[k], inv(hand_in_block(k)), pre, grasp, q_pre, q_grasp,
-                         float(np.linalg.norm(q_pre - q_now))))
-    out.sort(key=lambda g: g.cost)
+    for s in offsets:
+        group = []
+        for k in range(len(SYMMETRIES)):
+            name = NAMES[k] + (f"@{s:+.3f}" if s else "")
+            pre, grasp = grasp_poses(T_block, k, s)
+            if grasp[2, 3] < MIN_FLANGE_Z or pre[2, 3] < MIN_FLANGE_Z:
+                _note(reject, name, "NO_IK", "hand below the table")
+                continue
+            q_pre = robot.ik(pre, seeds=[q_now], rng=np.random.default_rng(rng_seed + k))
+            if q_pre is None:
+                _note(reject, name, "NO_IK", "pre-grasp")
+                continue
+            q_grasp = robot.ik(grasp, seeds=[q_pre], restarts=8, rng=np.random.default_rng(rng_seed + k))
+            if q_grasp is None:
+                _note(reject, name, "NO_IK", "grasp")
+                continue
+            why = checker.collision(q_pre) or checker.collision(q_grasp)
+            if why:
+                _note(reject, name, "GOAL_IN_COLLISION", why)
+                continue
+            group.append(Grasp(k, name, inv(hand_in_block(k, GRASP_DEPTH, s)), pre, grasp, q_pre, q_grasp,
+                               float(np.linalg.norm(q_pre - q_now)), s))
+        out += sorted(group, key=lambda g: g.cost)
     return out
 
 
-def _note(reject, k, failure, why):
+def _note(reject, name, failure, why):
     if reject is not None:
-        reject.append((NAMES[k], failure, why))
+        reject.append((name, failure, why))

@@ -29,6 +29,7 @@ MIN_TARGET_Z = 0.045      # FACTS §7: targets lower than this are raised to it
 LIFT = 0.05               # m up from the grasp before the transfer
 PRE_PLACE = (0.07, 0.05)  # m above the place pose (the lower one near the edge of the reach)
 RETREAT = (0.07, 0.05)    # m up from the place pose after the release
+OFFSET_MARGIN = 0.03      # an off-centre grasp keeps the pads (3 cm wide) this far inside the ends
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,7 @@ class PickPlacePlanner:
 
     def __init__(self, robot: Robot | None = None, settings: PlannerSettings = PlannerSettings(),
                  limits: Limits | None = None, rate: float = DEFAULT_RATE, seed: int = 0,
-                 max_time: float = 6.0):
+                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,)):
         self.robot = robot or Robot(limits=limits or Limits(), seed=seed)
         self.limits = limits or self.robot.limits
         self.checker = CollisionChecker(self.robot)
@@ -91,6 +92,9 @@ class PickPlacePlanner:
         self.rate = rate
         self.seed = seed
         self.max_time = max_time               # over all grasp candidates
+        # grasp offsets along the long axis [m]: (0,) is the reference's centre grasp; more
+        # (tried after the centre) widen the reach for decks at the cliffs
+        self.grasp_offsets = tuple(grasp_offsets)
 
     # -- the entry point -------------------------------------------------------------------
     def plan(self, scene: Scene, instruction, q_start=None) -> PlanResult:
@@ -113,7 +117,9 @@ class PickPlacePlanner:
         b = scene.blocks[ins.index]
         T_block = pose(b.pos, b.quat)
         rejected = []
-        grasps = feasible_grasps(self.robot, self.checker, T_block, q0, self.seed, rejected)
+        half = b.length / 2 - OFFSET_MARGIN
+        offsets = [s for s in self.grasp_offsets if abs(s) <= half] or [0.0]
+        grasps = feasible_grasps(self.robot, self.checker, T_block, q0, self.seed, rejected, offsets)
         stats["rejected"] = rejected
         best = _Fail("fetch", Failure(rejected[0][1]) if rejected else Failure.NO_IK,
                      f"no feasible grasp: {rejected[:3]}")

@@ -112,16 +112,17 @@ class TwinCamera:
         self.config = config or PerceptionConfig()
         self.rng = np.random.default_rng(seed)
         self._tmp = tempfile.TemporaryDirectory(prefix="cell-twin-camera-")
-        self._quad = self._write_quad(FACE / 2)
+        self._quad = self._write_quad("quad", FACE / 2, FACE / 2)
         self._tex: dict = {}
         self._quads: dict = {}        # marker id -> quad body
         self._covered: set = set()
+        self._plates: list = []
 
     # -- markers -----------------------------------------------------------------------------
-    def _write_quad(self, s):
-        path = os.path.join(self._tmp.name, "quad.obj")
-        with open(path, "w") as f:   # UVs such that the marker image is upright along local +y
-            f.write(f"v {-s} {-s} 0\nv {s} {-s} 0\nv {s} {s} 0\nv {-s} {s} 0\n"
+    def _write_quad(self, name, sx, sy):
+        path = os.path.join(self._tmp.name, f"{name}.obj")
+        with open(path, "w") as f:   # UVs such that the image is upright along local +y
+            f.write(f"v {-sx} {-sy} 0\nv {sx} {-sy} 0\nv {sx} {sy} 0\nv {-sx} {sy} 0\n"
                     "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvn 0 0 1\n"
                     "f 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n")
         return path
@@ -145,6 +146,20 @@ class TwinCamera:
             wp.changeVisualShape(body, -1, textureUniqueId=self._texture(marker_id), rgbaColor=(1, 1, 1, 1))
             self._quads[marker_id] = body
         return self._quads[marker_id]
+
+    def add_plate(self, image_rgb, size, T_table_plate):
+        """A flat printed plate (e.g. a calibration board), image upright along the plate's
+        +y, image columns along +x, face up along +z. Returns the body id."""
+        n = len(self._plates)
+        quad = self._write_quad(f"plate{n}", size[0] / 2, size[1] / 2)
+        path = os.path.join(self._tmp.name, f"plate{n}.png")
+        cv2.imwrite(path, np.ascontiguousarray(image_rgb[..., ::-1]))
+        wp = self.world.p
+        body = wp.createMultiBody(0, -1, wp.createVisualShape(p.GEOM_MESH, fileName=quad),
+                                  T_table_plate[:3, 3].tolist(), matrix_to_quat(T_table_plate[:3, :3]))
+        wp.changeVisualShape(body, -1, textureUniqueId=wp.loadTexture(path), rgbaColor=(1, 1, 1, 1))
+        self._plates.append(body)
+        return body
 
     def cover(self, marker_id, covered: bool = True):
         """Hide a marker under a blank sticker (tests: a marker that cannot be seen)."""

@@ -8,7 +8,7 @@ import os
 
 from ..errors import UsageError
 from ..paths import DEFAULT_POLICY, DEFAULT_TELEPORT_POLICY, OUT
-from .common import add_task_args, scene_from_args
+from .common import add_bus_args, add_task_args, bus_from_args, scene_from_args
 
 
 def add_args(p):
@@ -27,6 +27,9 @@ def add_args(p):
     p.add_argument("--gui", action="store_true")
     p.add_argument("--yes", action="store_true", help="do not ask the operator to confirm motion on hardware")
     p.add_argument("--speed", type=float, default=0.3, help="speed scale on hardware (0-1]")
+    p.add_argument("--remote", action="append", default=[], choices=["designer", "planner", "twin"],
+                   help="a component served by another process (cell serve ...); not started here")
+    add_bus_args(p)
 
 
 def default_policy(arg) -> str:
@@ -44,9 +47,16 @@ def run(args) -> int:
         raise UsageError(f"--out: a recording must end in .mcap, got {args.out}")
     scene = scene_from_args(args)
     from ..build import run_build
+    local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
     result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,
                        low_level=args.low_level, out=args.out, gui=args.gui, seed=args.seed,
-                       yes=args.yes, speed=args.speed, designer=args.designer)
+                       yes=args.yes, speed=args.speed, designer=args.designer,
+                       serve_local=local, bus=bus_from_args(args))
+    if result.report.fault:
+        from ..errors import Fault
+        if result.recording:
+            print(f"recording: {result.recording}")
+        raise Fault(result.report.fault)
     png = args.png or str(OUT / f"build-{args.seed}.png")
     os.makedirs(os.path.dirname(os.path.abspath(png)), exist_ok=True)
     result.save_render(png)

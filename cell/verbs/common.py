@@ -54,3 +54,22 @@ def scene_from_args(args) -> Scene:
         return task_from_seed(args.seed, cfg).validate()
     except SceneError as e:
         raise UsageError(str(e)) from None
+
+
+def add_bus_args(p):
+    g = p.add_argument_group("bus")
+    g.add_argument("--config", help="cell config TOML (default: the packaged cell/cell.toml)")
+    g.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--connect", action="append", help="Zenoh endpoint to connect to")
+
+
+def bus_from_args(args):
+    from ..bus import Bus
+    from ..config import load_config
+    overrides = {}
+    if args.listen:
+        overrides["listen"] = args.listen
+    if args.connect:
+        overrides["connect"] = args.connect
+        overrides.setdefault("listen", [])
+    return Bus.open(load_config(args.config) if args.config else None, **overrides)

@@ -21,6 +21,7 @@ def add_args(p):
     p.add_argument("--blocks", default="7", help="N, or several: 3,5,7 (episodes split evenly)")
     p.add_argument("--gap-min", type=float, default=HEADLINE["gap_range"][0], help="metres")
     p.add_argument("--gap-max", type=float, default=HEADLINE["gap_range"][1], help="metres")
+    p.add_argument("--tasks-from", metavar="DIR", help="evaluate on the initial scenes of these recordings")
     p.add_argument("--low-level", choices=["teleport", "motion"], default="teleport")
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--report", help="write the JSON report here (default: POLICY/eval-<tag>.json)")
@@ -46,10 +47,16 @@ def run(args) -> int:
     if args.low_level == "motion":
         raise UsageError("--low-level motion: the motion generator's evaluation is not available in this version")
     model, card = load_policy(args.policy)
+    recorded = ()
+    if args.tasks_from:
+        from ..designer.recorded import as_task, load_recordings
+        recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from).tasks)
+        ns = [0]
     results, finals = [], []
     with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed) as venv:
         for k, n in enumerate(ns):
-            cfg = TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max))
+            cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
+                   TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
             share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
             r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png))
             results += r["outcomes"]
@@ -57,7 +64,8 @@ def run(args) -> int:
     out = summarise(results)
     out.update(policy=str(args.policy), low_level=args.low_level, gap=[args.gap_min, args.gap_max],
                seed=args.seed, blocks=ns)
-    tag = f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}"
+    tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
+           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
     try:
         report.write_text(json.dumps(out, indent=1))

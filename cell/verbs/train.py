@@ -41,6 +41,9 @@ def add_args(p):
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--address", help="Ray cluster address (with --backend ray)")
     p.add_argument("--init", help="start from this policy folder (fine-tuning)")
+    p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "
+                   "and the states right before their failures")
+    p.add_argument("--mix", type=float, default=0.5, help="share of recorded tasks at fresh resets")
     p.add_argument("--max-minutes", type=float, default=0, help="stop after this wall time (0: no limit)")
     p.add_argument("--quiet", action="store_true")
 
@@ -66,7 +69,9 @@ def _config_from_args(args):
         pcfg = PolicyConfig(width=args.width, heads=args.heads, block=args.block)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    return TrainConfig(total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
+    if not 0 <= args.mix <= 1:
+        raise UsageError(f"--mix: a probability in [0, 1], got {args.mix}")
+    return TrainConfig(recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
@@ -133,6 +138,8 @@ def run(args) -> int:
         c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3))
         save_policy(export, trainer.model, dict(
             name=export.name, low_level="teleport",
+            recordings=trainer.recorded.files if trainer.recorded else [],
+            init=args.init,
             training=dict(env_steps=trainer.env_steps, hours=round(trainer.train_seconds / 3600, 3),
                           iterations=trainer.iter, run=str(run_dir.name), config=asdict(cfg),
                           chunks=card_chunks + [c]),

@@ -1,0 +1,228 @@
+"""Eye-in-hand calibration: the camera's pose on the hand, from arm poses and views of a
+fixed ArUco board, stored as the [camera.hand_eye] table of a cell config TOML file.
+
+The arm reports T_base_gripper per view; the board pose in the camera T_cam_target comes
+from solvePnP on the board's marker corners. cv2.calibrateHandEye solves
+T_base_gripper_i · X · T_cam_target_i = T_base_target (the same for all i) for
+X = T_gripper_cam. The residual report is how far each view's T_base_target lies from
+their mean (translation mm, rotation deg): the calibration's self-consistency.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import tempfile
+import tomllib
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+from .config import PerceptionConfig, PerceptionError
+from .geometry import angle_between, inv, make_T, matrix_to_quat
+from .markers import detect, make_detector
+
+METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK, "horaud": cv2.CALIB_HAND_EYE_HORAUD,
+           "andreff": cv2.CALIB_HAND_EYE_ANDREFF, "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+TABLE = ("camera", "hand_eye")
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A grid of markers (ids first_id...) printed on a flat plate."""
+    cols: int = 4
+    rows: int = 3
+    marker: float = 0.04
+    gap: float = 0.01
+    first_id: int = 20
+
+    @property
+    def size(self):
+        return (self.cols * self.marker + (self.cols - 1) * self.gap,
+                self.rows * self.marker + (self.rows - 1) * self.gap)
+
+    def board(self, config: PerceptionConfig):
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config.dictionary))
+        ids = np.arange(self.first_id, self.first_id + self.cols * self.rows)
+        return cv2.aruco.GridBoard((self.cols, self.rows), self.marker, self.gap, d, ids)
+
+    def image(self, config: PerceptionConfig, px_per_m: int = 8000):
+        """RGB image of exactly the board's extent (board frame: origin at the top-left
+        corner of the first marker, x along the image columns, y along the rows)."""
+        w, h = self.size
+        img = self.board(config).generateImage((int(round(w * px_per_m)), int(round(h * px_per_m))), marginSize=0)
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+
+
+def board_pose(colour, K: Intrinsics, spec: BoardSpec, config: PerceptionConfig, min_markers: int = 4):
+    """(T_cam_target, markers used, RMS reprojection px) or None when too few markers."""
+    board = spec.board(config)
+    found = detect(make_detector(config), colour)
+    ids = set(int(i) for i in board.getIds().ravel())
+    found = [(i, c) for i, c in found if i in ids]
+    if len(found) < min_markers:
+        return None
+    corners = [c.reshape(1, 4, 2).astype(np.float32) for _, c in found]
+    obj, img = board.matchImagePoints(corners, np.array([[i] for i, _ in found], np.int32))
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K.K, K.dist, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        return None
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K.K, K.dist)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img.reshape(-1, 2)) ** 2, axis=1))))
+    return make_T(cv2.Rodrigues(rvec)[0], tvec), len(found), rms
+
+
+@dataclass
+class HandEye:
+    T_gripper_cam: np.ndarray
+    method: str
+    views: int
+    residual_mm: np.ndarray      # per view
+    residual_deg: np.ndarray
+
+    def report(self) -> dict:
+        t, q = self.T_gripper_cam[:3, 3], matrix_to_quat(self.T_gripper_cam[:3, :3])
+        return {"translation_m": [round(float(x), 6) for x in t], "rotation_quat_xyzw": [round(x, 8) for x in q],
+                "method": self.method, "views": self.views,
+                "residual_translation_mm_rms": round(float(np.sqrt(np.mean(self.residual_mm ** 2))), 4),
+                "residual_translation_mm_max": round(float(self.residual_mm.max()), 4),
+                "residual_rotation_deg_rms": round(float(np.sqrt(np.mean(self.residual_deg ** 2))), 4),
+                "residual_rotation_deg_max": round(float(self.residual_deg.max()), 4)}
+
+
+def calibrate_hand_eye(T_base_gripper: list, T_cam_target: list, method: str = "park") -> HandEye:
+    """X = T_gripper_cam from >= 3 view pairs (rotations about at least two axes)."""
+    if len(T_base_gripper) != len(T_cam_target):
+        raise ValueError("calibrate_hand_eye: need one target pose per arm pose")
+    if len(T_base_gripper) < 3:
+        raise PerceptionError(f"hand-eye calibration needs at least 3 views, got {len(T_base_gripper)}")
+    if method not in METHODS:
+        raise ValueError(f"calibrate_hand_eye: method must be one of {sorted(METHODS)}")
+    R, t = cv2.calibrateHandEye([T[:3, :3] for T in T_base_gripper], [T[:3, 3] for T in T_base_gripper],
+                                [T[:3, :3] for T in T_cam_target], [T[:3, 3] for T in T_cam_target],
+                                method=METHODS[method])
+    X = make_T(R, t)
+    targets = [G @ X @ C for G, C in zip(T_base_gripper, T_cam_target)]
+    mean_t = np.mean([T[:3, 3] for T in targets], axis=0)
+    U, _, Vt = np.linalg.svd(sum(T[:3, :3] for T in targets))
+    mean_R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    res_mm = np.array([1000 * np.linalg.norm(T[:3, 3] - mean_t) for T in targets])
+    res_deg = np.array([math.degrees(angle_between(T[:3, :3], mean_R)) for T in targets])
+    return HandEye(X, method, len(targets), res_mm, res_deg)
+
+
+# -- the [camera.hand_eye] table of a cell config file -----------------------------------------------
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x.item() if isinstance(x, np.generic) else x) for x in v) + "]"
+    raise TypeError(f"TOML writer: {type(v).__name__} is not supported")
+
+
+def write_hand_eye(path: str, values: dict):
+    """Replace (or add) the [camera.hand_eye] table, leaving the rest of the file as it was.
+    Written to a temporary file, parsed back, then moved into place."""
+    text = ""
+    if os.path.exists(path):
+        with open(path) as f:
+            text = f.read()
+        try:
+            tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise PerceptionError(f"{path}: not valid TOML ({e}); not touching it") from None
+    # drop the old table: from its header up to the next table header
+    text = re.sub(r"(?ms)^\[camera\.hand_eye\][^\n]*\n.*?(?=^\s*\[|\Z)", "", text).rstrip()
+    body = "[camera.hand_eye]\n# eye-in-hand: camera pose in the gripper frame (T_gripper_cam), written by `cell calibrate`\n"
+    body += "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
+    text = (text + "\n\n" if text else "") + body
+    data = tomllib.loads(text)
+    if "hand_eye" not in data.get("camera", {}):
+        raise PerceptionError(f"{path}: could not write the [camera.hand_eye] table")
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".cell-config-")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def read_hand_eye(path: str) -> np.ndarray | None:
+    """T_gripper_cam from a cell config file, or None when it has no [camera.hand_eye]."""
+    if not os.path.exists(path):
+        return None
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    he = data.get("camera", {}).get("hand_eye")
+    if not he:
+        return None
+    from ..scene import quat_to_matrix
+    return make_T(quat_to_matrix(he["rotation_quat_xyzw"]), he["translation_m"])
+
+
+# -- the synthetic calibration on the twin -----------------------------------------------------
+# a D435 on the xArm gripper: 7 cm off the flange axis, 4 cm up, looking along the tool
+TWIN_HAND_EYE = make_T(cv2.Rodrigues(np.radians([1.5, -2.0, 90.0]))[0], (0.07, 0.0, 0.04))
+BOARD_AT = (1.0, 0.6)        # board centre on the table, in front of the robot
+
+
+def twin_views(n: int, rng: np.random.Generator):
+    """n camera poses (table frame) looking at the board from 0.3-0.5 m, tilted up to 30 deg
+    and rolled: rotation about several axes, as calibrateHandEye needs."""
+    from .geometry import look_at
+    poses = []
+    for k in range(n):
+        tilt = math.radians(rng.uniform(8, 30))
+        az = 2 * math.pi * k / n + rng.uniform(-0.3, 0.3)
+        dist = rng.uniform(0.3, 0.5)
+        target = np.array([BOARD_AT[0], BOARD_AT[1], 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0]
+        eye = target + dist * np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
+        roll = rng.uniform(-math.pi, math.pi)
+        up = (math.cos(roll), math.sin(roll), 0.0)
+        poses.append(look_at(eye, target, up))
+    return poses
+
+
+def calibrate_twin(n_views: int = 15, seed: int = 0, noise=None, arm_noise=(0.0001, 0.02), method: str = "park",
+                   config: PerceptionConfig | None = None):
+    """Render the board from n views with the twin camera on a known hand-eye transform,
+    then calibrate from the rendered images alone. Returns (HandEye, truth X, info)."""
+    from ..scene import ROBOT_BASE
+    from ..sim_twin.camera import TwinCamera
+    from ..sim_twin.world import World
+    cfg = config or PerceptionConfig()
+    rng = np.random.default_rng(seed)
+    spec = BoardSpec()
+    world = World(None, full=False, seed=seed)
+    cam = TwinCamera(world, noise=noise, config=cfg, seed=seed)
+    cam.add_plate(spec.image(cfg), spec.size, make_T(t=(BOARD_AT[0], BOARD_AT[1], 0.0005)))
+    T_table_base = make_T(t=ROBOT_BASE)
+    grippers, targets, used = [], [], []
+    try:
+        for T_table_cam in twin_views(n_views, rng):
+            G = inv(T_table_base) @ T_table_cam @ inv(TWIN_HAND_EYE)
+            rgb, _ = cam.noisy(*cam.render(T_table_cam))
+            bp = board_pose(rgb, cam.K, spec, cfg)
+            if bp is None:
+                continue
+            # the arm reports its pose with a little error (repeatability ~0.1 mm)
+            dt, dr = arm_noise
+            G_rep = G @ make_T(cv2.Rodrigues(np.radians(rng.normal(0, dr, 3)))[0], rng.normal(0, dt, 3))
+            grippers.append(G_rep)
+            targets.append(bp[0])
+            used.append({"markers": bp[1], "reproj_px": round(bp[2], 3)})
+    finally:
+        cam.close()
+        world.close()
+    he = calibrate_hand_eye(grippers, targets, method)
+    err_mm = 1000 * float(np.linalg.norm(he.T_gripper_cam[:3, 3] - TWIN_HAND_EYE[:3, 3]))
+    err_deg = math.degrees(angle_between(he.T_gripper_cam[:3, :3], TWIN_HAND_EYE[:3, :3]))
+    info = {"views_rendered": n_views, "views_used": len(used), "per_view": used,
+            "error_vs_truth_mm": round(err_mm, 4), "error_vs_truth_deg": round(err_deg, 4)}
+    return he, TWIN_HAND_EYE, info

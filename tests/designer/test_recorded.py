@@ -1,0 +1,63 @@
+"""Offline retraining material: tasks and restart states read back from recordings."""
+import numpy as np
+import pytest
+
+from cell.build import run_build
+from cell.designer.policy import ActorCritic
+from cell.designer.policy_file import save_policy
+from cell.designer.recorded import as_task, load_recordings, read_run, restart_items
+from cell.replay import read_recording
+from cell.sim_twin.world import FAST, World, scene_from_state
+from cell.tasks import TaskConfig, task_from_seed
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    pol = d / "policy"
+    save_policy(pol, ActorCritic(), dict(name="untrained"))
+    cfg = TaskConfig(n_choices=(5,), gap_range=(0.4, 0.5))
+    scenes = [task_from_seed(s, cfg) for s in (1, 2)]
+    for k, sc in enumerate(scenes):     # an untrained designer: runs end without a bridge
+        run_build(sc, str(pol), low_level="teleport", out=str(d / f"run{k}.mcap"), display=None, max_steps=4)
+    (d / "corrupt.mcap").write_bytes(b"\x89MCAP0\r\n" + b"garbage" * 10)
+    return d, scenes
+
+
+def test_tasks_from_recordings_reproduce_the_initial_scene(recordings):
+    d, scenes = recordings
+    got = load_recordings(d)
+    assert [s for s, _ in got.skipped] == ["corrupt.mcap"]          # skipped with a reason, no crash
+    assert len(got.tasks) == 2 and {f["file"] for f in got.files} == {"run0.mcap", "run1.mcap"}
+    for task, truth in zip(got.tasks, scenes):
+        assert task.to_dict()["blocks"] == truth.validate().to_dict()["blocks"]
+        assert [c.pos for c in task.cliffs] == [tuple(c.pos) for c in truth.cliffs]
+        t = as_task(task)
+        assert t.lengths == truth.lengths and t.gap == pytest.approx(truth.gap, abs=1e-12)
+
+
+def test_failure_state_restores_in_the_twin_to_the_recorded_poses(recordings):
+    d, _ = recordings
+    _, restarts = read_run(d / "run0.mcap")
+    assert restarts, "a run that ended without a bridge gives restart states"
+    scene = restarts[-1]
+    states, obs, sky, gaps, ns = restart_items([scene])
+    w = World(profile=FAST)
+    w.rebuild()
+    w.set_state(states[0])
+    got = w.read_scene()
+    for a, b in zip(got.blocks, scene.blocks):
+        assert np.allclose(a.pos, b.pos, atol=1e-9) and np.allclose(a.quat, b.quat, atol=1e-9)
+    assert gaps[0] == pytest.approx(scene.gap, abs=1e-6) and ns[0] == len(scene.blocks)
+
+
+def test_old_schema_version_is_refused_by_name(tmp_path):
+    from mcap.writer import Writer
+    with open(tmp_path / "old.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel("cell/cell0/scene", "json", 0)
+        w.add_message(ch, 1, b'{"v": 0, "kind": "scene", "body": {}}', 1)
+        w.finish()
+    with pytest.raises(ValueError, match="'scene' v0"):
+        read_run(tmp_path / "old.mcap")

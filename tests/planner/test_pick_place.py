@@ -1,0 +1,73 @@
+"""Pick-and-place plans: phases, named failures, and the block landing on target in the twin."""
+import math
+
+import numpy as np
+import pytest
+
+from cell.designer.env import Placement
+from cell.drivers.base import execute_plan
+from cell.drivers.twin import TwinArm
+from cell.planner.failures import Failure
+from cell.planner.pick_place import PHASES, Instruction
+from cell.planner.timing import limit_violation
+
+from conftest import PIER
+
+
+def _angle(q1, q2):
+    return 2 * math.acos(min(1.0, abs(float(np.dot(q1, q2)))))
+
+
+def test_simple_pick_and_place_lands_on_target_in_the_twin(planner, simple_scene):
+    r = planner.plan(simple_scene, PIER)
+    assert r.ok, (r.failure, r.phase, r.detail)
+    assert [s.name for s in r.segments] == list(PHASES)
+    assert [s.gripper for s in r.segments] == [None, "close", None, "open", None, None]
+    for s in r.segments:
+        if s.trajectory is not None:
+            assert limit_violation(s.trajectory, planner.limits) is None
+    np.testing.assert_allclose(r.segments[-1].trajectory.q[-1], planner.robot.home_q(), atol=1e-9)
+    assert r.stats["time"] < 5.0
+    arm = TwinArm(scene=simple_scene, home=planner.robot.home_q())
+    try:
+        arm.connect()
+        ex = execute_plan(arm, r)
+        assert ex.ok, ex
+        pos, quat = arm.p.getBasePositionAndOrientation(arm.world.blocks[0])
+        assert np.linalg.norm(np.subtract(pos, PIER[1])) < 0.01
+        assert _angle(quat, PIER[2]) < math.radians(3)
+        assert not arm.state().holding
+        np.testing.assert_allclose(arm.state().joints, planner.robot.home_q(), atol=0.01)
+    finally:
+        arm.close()
+
+
+def test_designer_placement_is_an_instruction(simple_scene):
+    pl = Placement(1, 0.6, 0.2, 0.3)
+    ins = Instruction.make(pl)
+    assert ins.index == 1 and ins.pos == pl.pos and ins.quat == pl.quat
+
+
+def test_target_inside_a_cliff_is_goal_in_collision(planner, simple_scene):
+    lo, _ = simple_scene.faces
+    r = planner.plan(simple_scene, (0, (1.3, lo + 0.06, 0.15), (0, 0, 0, 1)))   # 4 cm into cliff 0
+    assert not r.ok and r.failure == Failure.GOAL_IN_COLLISION and r.phase == "transfer"
+    assert r.segments == []
+
+
+def test_out_of_reach_target_is_no_ik(planner, simple_scene):
+    r = planner.plan(simple_scene, (0, (1.3, 1.4, 0.3), (0, 0, 0, 1)))
+    assert not r.ok and r.failure == Failure.NO_IK
+
+
+def test_bad_index_and_low_target(planner, simple_scene):
+    r = planner.plan(simple_scene, (9, (1.3, 0.6, 0.1), (0, 0, 0, 1)))
+    assert not r.ok and r.failure == Failure.BAD_INSTRUCTION
+    r = planner.plan(simple_scene, (1, (1.3, 0.6, 0.0), (0, 0, 0, 1)))
+    assert r.instruction.pos[2] == pytest.approx(0.045) and r.stats.get("z_raised") == pytest.approx(0.045)
+
+
+def test_planning_world_is_left_as_the_scene(planner, simple_scene):
+    before = planner.robot.world.get_state()
+    planner.plan(simple_scene, PIER)
+    np.testing.assert_allclose(planner.robot.world.get_state(), before)
