@@ -52,12 +52,13 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
               display=live_display, bus=None, record: bool = True, max_steps: int = 30) -> BuildResult:
     from .bus import Bus
     from .components import DesignerService, PlannerService, TwinService
-    from .designer.policy_file import read_card
+    from .designer.policy_file import load_policy
     from .recorder import Recorder
     from .errors import UsageError
     if arm != "twin":
         raise UsageError("--arm xarm: the xArm driver is not available in this version")
-    card = read_card(policy) if designer == "policy" else {"name": "scripted"}
+    # validated in full before anything is recorded or moved
+    card = load_policy(policy)[1] if designer == "policy" else {"name": "scripted"}
     bus = bus or Bus.open(config)
     rec = None
     try:

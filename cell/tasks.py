@@ -65,6 +65,18 @@ def spannable(lengths, gap) -> bool:
     return sum(x for x in lengths if x != L) - 0.02 > gap
 
 
+def cannot_span(lengths, gap) -> str | None:
+    """Why these blocks can never bridge the gap, or None. Necessary for success: the deck
+    above 0.24 m must cover the gap plus 1 mm on each cliff, and no block covers more of it
+    than its length (lying) — so all lengths end to end must reach that far."""
+    need = gap + 0.002
+    total = sum(lengths)
+    if total < need:
+        return (f"the {len(lengths)} blocks total {total * 100:.1f} cm end to end; the {gap * 100:.1f} cm gap "
+                f"needs at least {need * 100:.1f} cm of deck")
+    return None
+
+
 def sample_gap(rng: np.random.Generator, n: int, cfg: TaskConfig) -> float:
     if cfg.gap_range is not None:
         return float(rng.uniform(*cfg.gap_range))

@@ -173,10 +173,11 @@ def run(args) -> int:
         errs.append((kind, *pose_error(pos, quat, r.instruction.pos, r.instruction.quat)))
     report = dict(instructions=len(cases), kinds={k: sum(c[2] == k for c in cases) for k in KINDS})
     report.update(_summary(res_ours, "ours"))
-    for k in KINDS:
-        sel = [r for r, c in zip(res_ours, cases) if c[2] == k]
-        if sel:
-            report[f"ours_success_rate_{k}"] = round(sum(r.ok for r in sel) / len(sel), 4)
+    for name, res in (("ours", res_ours), ("ref", res_ref)):
+        for k in KINDS:
+            sel = [r for r, c in zip(res, cases) if c[2] == k]
+            if sel:
+                report[f"{name}_success_rate_{k}"] = round(sum(r.ok for r in sel) / len(sel), 4)
     if res_ref:
         report.update(_summary(res_ref, "ref"))
         both = [(a, b) for a, b in zip(res_ours, res_ref) if a.ok and b.ok]
@@ -193,8 +194,9 @@ def run(args) -> int:
         report["twin_ang_err_deg_p95"] = _pct(np.degrees(da), 95)
         within = [a < POS_OK and b < ANG_OK for a, b in zip(dp, da)]
         report["twin_within_1cm_3deg"] = round(float(np.mean(within)), 4) if within else None
-        for k in KINDS:
-            w = [a < POS_OK and b < ANG_OK for kk, a, b in errs if kk == k]
+        for k in KINDS + ("designer_like",):
+            w = [a < POS_OK and b < ANG_OK for kk, a, b in errs
+                 if kk == k or (k == "designer_like" and kk != "random")]
             if w:
                 report[f"twin_within_1cm_3deg_{k}"] = round(float(np.mean(w)), 4)
         arm.close()

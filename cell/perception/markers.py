@@ -50,13 +50,71 @@ def object_points(size: float) -> np.ndarray:
     return np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]], np.float64)
 
 
-def detect(detector, colour: np.ndarray):
-    """[(marker id, (4, 2) corners)] in an RGB image."""
+def detect(detector, colour: np.ndarray, refine: bool = True):
+    """[(marker id, (4, 2) corners)] in an RGB image; corners refined on the edges."""
     grey = cv2.cvtColor(colour, cv2.COLOR_RGB2GRAY) if colour.ndim == 3 else colour
     corners, ids, _ = detector.detectMarkers(grey)
     if ids is None:
         return []
-    return [(int(i), c.reshape(4, 2).astype(np.float64)) for i, c in zip(ids.ravel(), corners)]
+    out = [(int(i), c.reshape(4, 2).astype(np.float64)) for i, c in zip(ids.ravel(), corners)]
+    if refine:
+        g = grey.astype(np.float32)
+        out = [(i, refine_on_edges(g, c, detector.getDictionary().markerSize + 2)) for i, c in out]
+    return out
+
+
+def refine_on_edges(grey: np.ndarray, corners: np.ndarray, cells: int) -> np.ndarray:
+    """Corners as intersections of lines fitted to the four outer edges of the black border.
+
+    Corner-based subpixel refinement pulls a blurred convex corner ~0.25 px into the dark
+    square (measured on ideal renders), which shrinks the marker and biases the distance by
+    ~0.5 %; an edge's mid-grey crossing is unbiased and a side has tens of pixels to average.
+    Returns the input when an edge cannot be fitted or a corner would move > 1.5 px."""
+    c = corners
+    centre = c.mean(axis=0)
+    side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    half = max(1.0, min(4.0, 0.45 * side / cells))         # stay within the border cell and the margin
+    offs = np.arange(-half, half + 1e-9, 0.25, dtype=np.float32)
+    lines = []
+    for k in range(4):
+        a, b = c[k], c[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-d[1], d[0]])
+        if n @ ((a + b) / 2 - centre) < 0:
+            n = -n                                        # outwards: dark -> light
+        ts = np.linspace(0.15, 0.85, max(6, int(np.linalg.norm(b - a) / 1.5)))
+        base = a[None] + ts[:, None] * (b - a)[None]
+        pts = base[:, None, :] + offs[None, :, None] * n[None, None, :]
+        prof = cv2.remap(grey, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+        lo, hi = prof[:, :3].mean(axis=1), prof[:, -3:].mean(axis=1)
+        ok = hi - lo > 20
+        if ok.sum() < 4:
+            return corners
+        mid = (0.5 * (lo + hi))[:, None]
+        above = prof >= mid
+        edge = []
+        for j in np.nonzero(ok)[0]:
+            i = int(np.argmax(above[j]))                  # first sample at or above mid-grey
+            if i == 0:
+                continue
+            f = (mid[j, 0] - prof[j, i - 1]) / max(prof[j, i] - prof[j, i - 1], 1e-6)
+            edge.append(base[j] + (offs[i - 1] + f * 0.25) * n)
+        if len(edge) < 4:
+            return corners
+        vx, vy, x0, y0 = cv2.fitLine(np.array(edge, np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+        lines.append((np.array([x0, y0]), np.array([vx, vy])))
+    out = np.empty_like(c)
+    for k in range(4):                                    # corner k lies on edges k-1 and k
+        (p1, d1), (p2, d2) = lines[k - 1], lines[k]
+        A = np.array([d1, -d2]).T
+        if abs(np.linalg.det(A)) < 1e-6:
+            return corners
+        s_ = np.linalg.solve(A, p2 - p1)[0]
+        out[k] = p1 + s_ * d1
+    if np.max(np.linalg.norm(out - c, axis=1)) > 1.5:
+        return corners
+    return out
 
 
 def _rays(K: Intrinsics, uv: np.ndarray) -> np.ndarray:

@@ -46,6 +46,10 @@ def run(args) -> int:
     if args.out and not args.out.endswith(".mcap"):
         raise UsageError(f"--out: a recording must end in .mcap, got {args.out}")
     scene = scene_from_args(args)
+    from ..tasks import cannot_span
+    why = cannot_span(scene.lengths, scene.gap)
+    if why:
+        raise UsageError(f"materials cannot span the gap: {why} (nothing moved)")
     from ..build import run_build
     local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
     result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,
