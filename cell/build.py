@@ -49,7 +49,8 @@ def live_display(stage, step, elapsed, detail):
 def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = None, low_level: str = "motion",
               out: str | None = None, gui: bool = False, seed: int = 0, yes: bool = False, speed: float = 0.3,
               designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
-              display=live_display, bus=None, record: bool = True, max_steps: int = 30) -> BuildResult:
+              display=live_display, bus=None, record: bool = True, max_steps: int = 30,
+              scan: str = "perception", search: int = 1, budget: float = 30.0) -> BuildResult:
     from .bus import Bus
     from .components import DesignerService, PlannerService, TwinService
     from .designer.policy_file import load_policy
@@ -61,19 +62,21 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
     card = load_policy(policy)[1] if designer == "policy" else {"name": "scripted"}
     bus = bus or Bus.open(config)
     rec = None
+    services = []
     try:
         if record:
             rec = Recorder(bus, out, run=dict(task=scene.to_dict(), policy=card, seed=seed, low_level=low_level,
-                                              arm=arm, scan="ground truth of the twin (perception not in the loop)",
+                                              arm=arm, scan=("perception (the twin's camera) for the first scan, then the twin's state"
+                                                                if scan == "perception" else "ground truth of the twin"),
                                               designer=designer)).start()
-        services = []
         if "twin" in serve_local:
-            twin = TwinService(bus, scene, low_level=low_level, gui=gui, seed=seed)
+            twin = TwinService(bus, scene, low_level=low_level, gui=gui, seed=seed, scan=scan)
             services.append(twin)
         if "planner" in serve_local:
             services.append(PlannerService(bus, low_level=low_level, seed=seed))
         if "designer" in serve_local:
-            services.append(DesignerService(bus, policy, scripted=(designer == "scripted")))
+            services.append(DesignerService(bus, policy, scripted=(designer == "scripted"), search_k=search,
+                                            search_budget=budget, seed=seed))
         ctl = Controller(bus, display=display, max_steps=max_steps)
         report = ctl.run()
         if display and sys.stderr.isatty():
@@ -85,6 +88,9 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             render = twin.world.render(Camera(eye=(2.1, v - 0.6, 0.75), target=(1.3, v, 0.15)))[0]
         return BuildResult(report, str(rec.path) if rec else None, render)
     finally:
+        for svc in services:
+            if hasattr(svc, "close"):
+                svc.close()
         if rec:
             time.sleep(0.2)        # let the last messages arrive
             rec.close()

@@ -40,17 +40,30 @@ def placement_of(ins: Instruction) -> Placement:
 class DesignerService:
     """Serves rpc/design with a learned policy (`policy` folder) or the scripted baseline."""
 
-    def __init__(self, bus, policy: str | None = None, scripted: bool = False):
+    def __init__(self, bus, policy: str | None = None, scripted: bool = False, search_k: int = 1,
+                 search_budget: float = 30.0, seed: int = 0, feasible=None):
         from .designer.designer import Designer
         self.bus = bus
         self.scripted = scripted
         self.designer = None if scripted else Designer(policy)
+        self.search = None
+        if not scripted and search_k > 1:
+            from .designer.search import Search
+            self.search = Search(self.designer.model, k=search_k, budget_s=search_budget, seed=seed,
+                                 feasible=feasible)
         self._queue = []
         bus.serve(RPC_DESIGN, self.design)
         bus.declare_alive("designer")
 
+    def close(self):
+        if self.search is not None:
+            self.search.close()
+
     def design(self, msg: SceneMsg) -> Instruction:
         scene = msg.to_scene()
+        if msg.source == "perception":      # refuse to design from a scene we are unsure of
+            from .perception import check_confidence
+            check_confidence(scene)
         step = int(scene.meta.get("step", 0))
         if self.scripted:
             from .designer import scripted
@@ -58,6 +71,10 @@ class DesignerService:
                 self._queue = scripted.plan(scene)
             p = self._queue.pop(0) if self._queue else None
             return instruction_of(p, scene, step, "scripted")
+        if self.search is not None:
+            from .designer.env import decode
+            a, _ = self.search.step(scene, step)
+            return instruction_of(decode(a), scene, step, f"search-k{self.search.k}")
         return instruction_of(self.designer.propose(scene), scene, step, "policy")
 
 
@@ -98,12 +115,15 @@ class TwinService:
     arm states on the bus, and e-stop."""
 
     def __init__(self, bus, scene: Scene, low_level: str = "motion", gui: bool = False, seed: int = 0,
-                 rate: float = 100.0):
+                 rate: float = 100.0, scan: str = "perception"):
         from .sim_twin.world import REFERENCE, World
         self.bus = bus
         self.world = World(scene, REFERENCE, full=True, gui=gui, seed=seed)
         self.low_level = low_level
         self.rate = rate
+        self.scan_mode = scan
+        self.seed = seed
+        self.scans = 0
         self.estopped = threading.Event()
         self.arm = None
         self._lock = threading.Lock()
@@ -121,7 +141,20 @@ class TwinService:
             self.arm.estop()
 
     def scan(self, _msg) -> SceneMsg:
+        """The first scan goes through perception (the twin's RealSense, ArUco markers); later
+        ones read the twin's state: mid-build, placed blocks cover each other's markers, and a
+        dry run's closed loop designs from the scene as it really is."""
         with self._lock:
+            self.scans += 1
+            if self.scan_mode == "perception" and self.scans == 1:
+                from .perception import scan_twin
+                scene, report = scan_twin(self.world, seed=self.seed)
+                errs = [b for b in report["blocks"] if "centre_mm" in b]
+                scene.meta["perception_vs_truth"] = dict(
+                    gap_mm=round(report["gap_mm"], 3),
+                    max_centre_mm=round(max((b["centre_mm"] for b in errs), default=0.0), 3),
+                    max_length_mm=round(max((b["length_mm"] for b in errs), default=0.0), 3))
+                return SceneMsg.of(scene, stage="scan", source="perception")
             return SceneMsg.of(self.world.read_scene(), stage="scan", source="ground_truth")
 
     def execute(self, traj: TrajectoryMsg) -> Status:

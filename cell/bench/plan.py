@@ -63,7 +63,7 @@ def _pier(rng, scene, i):
 
 def _deck(rng, scene, i):
     lo, hi = scene.faces
-    u = float(rng.uniform(0.0, 0.06))              # centre over the cliff top, near its face
+    u = float(rng.uniform(0.02, 0.07))             # centre over the cliff top (stable), near its face
     y = lo - u if rng.random() < 0.5 else hi + u
     return (CLIFF_X, y, CLIFF_HEIGHT + BLOCK_HALF_W), _quat_x(0.0)
 
@@ -127,7 +127,9 @@ def _summary(results, prefix):
         if not r.ok:
             key = f"{r.phase}:{r.failure.value}"
             fails[key] = fails.get(key, 0) + 1
+    legs = [m for r in ok for ms in r.stats.get("methods", {}).values() for m in ms]
     return {f"{prefix}_success_rate": round(len(ok) / len(results), 4),
+            f"{prefix}_rrt_leg_fraction": round(legs.count("rrt") / len(legs), 4) if legs else None,
             f"{prefix}_plan_s_median": _pct(times, 50), f"{prefix}_plan_s_p95": _pct(times, 95),
             f"{prefix}_plan_s_median_ok": _pct(ok_times, 50), f"{prefix}_plan_s_p95_ok": _pct(ok_times, 95),
             f"{prefix}_duration_s_median": _pct(dur, 50), f"{prefix}_duration_s_p95": _pct(dur, 95),
@@ -154,7 +156,7 @@ def run(args) -> int:
                             grasp_offsets=offsets)
     ref = None if args.no_reference else PickPlacePlanner(robot, REFERENCE_SETTINGS, rate=args.rate, seed=args.seed)
     arm = None if args.no_twin else TwinArm(release_sigma=args.release_sigma, seed=args.seed, home=robot.home_q())
-    res_ours, res_ref, errs, exec_fail = [], [], [], {}
+    res_ours, res_ref, errs, exec_fail, exec_detail = [], [], [], {}, []
     for scene, ins, kind in cases:
         r = ours.plan(scene, ins)
         res_ours.append(r)
@@ -168,6 +170,7 @@ def run(args) -> int:
         ex = execute_plan(arm, r)
         if not ex.ok:
             exec_fail[f"{ex.phase}:{ex.error.name}"] = exec_fail.get(f"{ex.phase}:{ex.error.name}", 0) + 1
+            exec_detail.append(f"{kind} {ex.phase}: {ex.detail}")
             continue
         pos, quat = arm.p.getBasePositionAndOrientation(arm.world.blocks[ins[0]])
         errs.append((kind, *pose_error(pos, quat, r.instruction.pos, r.instruction.quat)))
@@ -188,6 +191,7 @@ def run(args) -> int:
         da = [e[2] for e in errs]
         report["twin_executed"] = len(errs)
         report["twin_exec_failures"] = exec_fail
+        report["twin_exec_failure_details"] = exec_detail[:5]
         report["twin_pos_err_cm_median"] = _pct(np.multiply(dp, 100), 50)
         report["twin_pos_err_cm_p95"] = _pct(np.multiply(dp, 100), 95)
         report["twin_ang_err_deg_median"] = _pct(np.degrees(da), 50)

@@ -58,6 +58,7 @@ class TrainConfig:
     dispatch_fraction: float = 1920 / 65536
     n_choices: tuple = (3, 5, 7)
     curriculum: bool = True
+    hard_only: bool = False              # every task from the hard gap range of its N (ablations)
     profile: str = "fast"
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
@@ -95,7 +96,7 @@ class Trainer:
         self.opt_aux = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.adam_eps)
         self.store = PMRStore(cfg.pmr_capacity, mode=cfg.pmr, seed=cfg.seed,
                               aux_error_fn=self._aux_error if cfg.pmr == "aux" else None)
-        self.hard_ratio = {n: 0.01 for n in cfg.n_choices}
+        self.hard_ratio = {n: (1.0 if cfg.hard_only else 0.01) for n in cfg.n_choices}
         self.recorded = None
         if cfg.recordings:
             self._load_recordings(cfg.recordings)
@@ -162,7 +163,7 @@ class Trainer:
         stats = self.policy_phase(roll, adv)
         stats.update(self.aux_phase(roll, ret))
         stats.update(self.pmr_hook(roll))
-        if cfg.curriculum:
+        if cfg.curriculum and not cfg.hard_only:
             self.update_curriculum()
         self.iter += 1
         self.env_steps += cfg.batch

@@ -129,7 +129,8 @@ class TwinArm(Arm):
             if err > TRACK_TOL:
                 self.stop()
                 self.error = ErrorCode.TRACKING
-                raise DriverError(ErrorCode.TRACKING, f"{err:.3f} rad off at t={k * self.dt:.2f} s")
+                raise DriverError(ErrorCode.TRACKING, f"{err:.3f} rad off at t={k * self.dt:.2f} s; "
+                                                      f"touching {self._contacts()}")
         goal = trajectory.q[-1]
         self._command(goal, np.zeros(7))
         for _ in range(HOLD_STEPS):            # converge on the last sample
@@ -177,10 +178,12 @@ class TwinArm(Arm):
         self._attach(block)
 
     def gripper_open(self):
+        """Open the fingers, let the block go, optionally push it once with a random force,
+        and let it settle."""
         self._ready()
         held = self.held
-        self._detach()
         self.gripper_position(FINGER_OPEN_GAP)
+        self._detach()
         if held is not None and self.release_sigma > 0:    # one step of random force
             f = self.rng.normal(0.0, self.release_sigma, 3)
             body = self.world.blocks[held]
@@ -189,6 +192,12 @@ class TwinArm(Arm):
             self._step()
         self._settle()
 
+    def _contacts(self) -> list:
+        """(robot link, other body) pairs in contact now, the held block left out."""
+        held = self.world.blocks[self.held] if self.held is not None else None
+        return sorted({(c[3], c[2]) for c in self.p.getContactPoints(bodyA=self.body)
+                       if c[2] != held and c[8] < 0})
+
     def _block_between_fingers(self):
         for i, body in enumerate(self.world.blocks):
             if all(self.p.getContactPoints(self.body, body, f, -1) for f in self.fingers):
@@ -196,19 +205,31 @@ class TwinArm(Arm):
         return None
 
     def _attach(self, i: int):
+        """Hold block i where it is now; the fingers stay where they touched it."""
+        self._command_fingers(float(np.mean([self.p.getJointState(self.body, f)[0] for f in self.fingers])))
         body = self.world.blocks[i]
         tpos, tquat = self.p.getLinkState(self.body, self.tcp, computeForwardKinematics=True)[4:6]
         bpos, bquat = self.p.getBasePositionAndOrientation(body)
         ipos, iquat = self.p.invertTransform(tpos, tquat)
-        rpos, rquat = self.p.multiplyTransforms(ipos, iquat, bpos, bquat)   # block in the tcp frame
+        self._constrain(i, self.p.multiplyTransforms(ipos, iquat, bpos, bquat))   # block in the tcp frame
+
+    def _constrain(self, i: int, grip):
+        """Hold block i at `grip` (pose in the tcp frame). The pads stop touching it (FACTS §7
+        disables fingers vs the held block): pads pressing on a block that is welded to the
+        same hand jam the fingers and kick the block when they open."""
+        body = self.world.blocks[i]
         self.constraint = self.p.createConstraint(self.body, self.tcp, body, -1, _pb.JOINT_FIXED, (0, 0, 0),
-                                                  rpos, (0, 0, 0), rquat, (0, 0, 0, 1))
+                                                  grip[0], (0, 0, 0), grip[1], (0, 0, 0, 1))
         self.p.changeConstraint(self.constraint, maxForce=2000)
-        self.held, self._grip = i, (rpos, rquat)
+        for f in self.fingers:
+            self.p.setCollisionFilterPair(self.body, body, f, -1, 0)
+        self.held, self._grip = i, grip
 
     def _detach(self):
         if self.constraint is not None:
             self.p.removeConstraint(self.constraint)
+            for f in self.fingers:
+                self.p.setCollisionFilterPair(self.body, self.world.blocks[self.held], f, -1, 1)
         self.constraint, self.held = None, None
 
     def _settle(self):
@@ -231,12 +252,7 @@ class TwinArm(Arm):
         self._detach()
         self.p.restoreState(sid)
         if held is not None:
-            self._grip = grip
-            body = self.world.blocks[held]
-            self.constraint = self.p.createConstraint(self.body, self.tcp, body, -1, _pb.JOINT_FIXED, (0, 0, 0),
-                                                      grip[0], (0, 0, 0), grip[1], (0, 0, 0, 1))
-            self.p.changeConstraint(self.constraint, maxForce=2000)
-            self.held = held
+            self._constrain(held, grip)
         self._command(target, np.zeros(7))
         self._command_fingers(finger)
 

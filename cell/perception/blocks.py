@@ -23,7 +23,7 @@ from ..scene import BLOCK_HALF_W, CLIFF_HALF, Block, Cliff, Scene
 from .camera import Frame, FrameSource, Intrinsics, median_frame
 from .config import PerceptionConfig, PerceptionError
 from .geometry import make_T, matrix_to_quat, yaw_of
-from .markers import MarkerObs, make_detector, observe
+from .markers import make_detector, observe
 
 DEFAULT_THRESHOLD = 0.5
 
@@ -94,24 +94,29 @@ class Footprint:
     truncated: bool        # an end borders cells no view saw: the length is a lower bound
 
 
-def footprint(hmap: HeightMap, centre_xy, top_z: float, config: PerceptionConfig, reach: float = 0.2):
-    """The block's top-down rectangle near centre_xy, from height-map cells in the band of its
-    top face (which separates a block from a cliff it lies on), or None."""
-    rc = hmap.cell(centre_xy)
+def footprint(hmap: HeightMap, marker_T: np.ndarray, config: PerceptionConfig, reach: float = 0.2):
+    """The block's top-face rectangle near its marker, or None: the height-map cells within
+    `face_band` of the marker's plane (which separates a block from a cliff it lies on and
+    from its own side faces, smeared by depth noise at a slant), the connected region under
+    the marker, its 4-vertex contour approximation and minAreaRect. Sizes are corrected
+    for the plane's slope (a tilted block looks shorter from above)."""
+    pm, n = marker_T[:3, 3], marker_T[:3, 2]
+    if n[2] < 0.3:
+        return None                       # a face this steep is not a top face seen from above
+    grad = -n[:2] / n[2]                  # dz/dx, dz/dy of the top-face plane
+    rc = hmap.cell(pm[:2])
     w = int(reach / hmap.res)
     r0, c0 = max(rc[0] - w, 0), max(rc[1] - w, 0)
     top = hmap.top[r0:rc[0] + w, c0:rc[1] + w]
-    seen = hmap.seen[r0:rc[0] + w, c0:rc[1] + w]
-    # the top face only: side faces seen at a slant smear outwards with depth noise
-    lo = max(hmap.min_z, top_z - config.face_band)
-    mask = ((top >= lo) & (top <= top_z + config.face_band)).astype(np.uint8)
+    rows, cols = np.mgrid[r0:r0 + top.shape[0], c0:c0 + top.shape[1]]
+    xy = hmap.xy(rows.ravel(), cols.ravel())
+    z_face = (pm[2] + (xy - pm[:2]) @ grad).reshape(top.shape)
+    mask = (np.abs(top - z_face) <= config.face_band).astype(np.uint8)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))   # sampling holes
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=4)
-    if n <= 1:
-        return None
+    n_lab, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=4)
     here = (rc[0] - r0, rc[1] - c0)
     best, best_d = None, config.match_xy / hmap.res
-    for k in range(1, n):
+    for k in range(1, n_lab):
         if stats[k, cv2.CC_STAT_AREA] < 50:
             continue
         inside = 0 <= here[0] < labels.shape[0] and 0 <= here[1] < labels.shape[1] and labels[here] == k
@@ -128,10 +133,14 @@ def footprint(hmap: HeightMap, centre_xy, top_z: float, config: PerceptionConfig
     # the outermost occupied cells straddle the true edge: their centres are unbiased
     a, b = a * hmap.res, b * hmap.res
     yaw = math.radians(ang) + (0.0 if a >= b else math.pi / 2)
-    length, width = max(a, b), min(a, b)
+    d = np.array([math.cos(yaw), math.sin(yaw)])
+    perp = np.array([-d[1], d[0]])
+    length = max(a, b) * math.sqrt(1 + float(grad @ d) ** 2)
+    width = min(a, b) * math.sqrt(1 + float(grad @ perp) ** 2)
     centre = (hmap.x0 + (c0 + cx + 0.5) * hmap.res, hmap.y0 + (r0 + cy + 0.5) * hmap.res)
+    z_at = lambda p: float(pm[2] + (np.asarray(p) - pm[:2]) @ grad)  # noqa: E731
     return Footprint(length, width, centre, yaw, len(approx),
-                     _truncated(hmap, centre, yaw, length, width, top_z))
+                     _truncated(hmap, centre, d, perp, max(a, b), min(a, b), z_at))
 
 
 def in_image(T_table_cam, K: Intrinsics, P, margin=3.0) -> np.ndarray:
@@ -144,15 +153,15 @@ def in_image(T_table_cam, K: Intrinsics, P, margin=3.0) -> np.ndarray:
     return (z > 0) & (u >= margin) & (u <= K.width - 1 - margin) & (v >= margin) & (v <= K.height - 1 - margin)
 
 
-def _truncated(hmap: HeightMap, centre, yaw, length, width, top_z) -> bool:
+def _truncated(hmap: HeightMap, centre, d, perp, length, width, z_at) -> bool:
     """True when an end of the rectangle lies at the edge of every view that could show it:
     the block may go on beyond. (Cells behind a block are occluded, not out of view, so the
     test asks the cameras, not the height map.)"""
-    d = np.array([math.cos(yaw), math.sin(yaw)])
-    perp = np.array([-d[1], d[0]])
     for sign in (-1, 1):
-        ends = [np.r_[np.asarray(centre) + sign * d * (length / 2 + 0.004) + perp * off, top_z]
-                for off in (-width / 2, 0.0, width / 2)]
+        ends = []
+        for off in (-width / 2, 0.0, width / 2):
+            p = np.asarray(centre) + sign * d * (length / 2 + 0.004) + perp * off
+            ends.append(np.r_[p, z_at(p)])
         if not any(in_image(T, K, ends).all() for T, K in hmap.cameras):
             return True
     return False
@@ -294,14 +303,15 @@ def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blo
         f = fused[m]
         R, pm = f.T[:3, :3], f.T[:3, 3]
         centre = pm - R[:, 2] * cfg.block_marker_depth
-        fp = footprint(hmap, pm[:2], float(pm[2]), cfg)
+        fp = footprint(hmap, f.T, cfg)
         if fp is None:
             no_fp.append(m)
             continue
         yaw_axis = yaw_of(R) + math.pi / 2          # the long axis is the block's y
         d_axis = abs(math.remainder(fp.yaw - yaw_axis, math.pi))
         d_centre = math.hypot(fp.centre[0] - centre[0], fp.centre[1] - centre[1])
-        fp_ok = d_axis < math.radians(5) and d_centre < 0.01 and abs(fp.width - 2 * BLOCK_HALF_W) < 0.008
+        fp_ok = (d_axis < math.radians(5) and d_centre < 0.01 and abs(fp.width - 2 * BLOCK_HALF_W) < 0.008
+                 and fp.vertices == 4)
         flat = R[2, 2] > math.cos(math.radians(5))
         if fp_ok and flat and not fp.truncated:
             # a 10-25 cm rectangle fixes the in-plane angle better than a 4 cm marker
@@ -315,6 +325,7 @@ def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blo
         conf[str(i)] = round(c, 3)
         details[str(i)] = {"marker_id": m, "views": f.views, "reproj_px": round(f.reproj_px, 3),
                            "spread_mm": round(f.spread_mm, 2), "depth": f.depth,
+                           "ambiguous_views": f.ambiguous_views,
                            "footprint": {"length": round(fp.length, 4), "width": round(fp.width, 4),
                                          "vertices": fp.vertices, "truncated": fp.truncated, "agrees": fp_ok},
                            "reasons": reasons}

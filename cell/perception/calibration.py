@@ -84,7 +84,7 @@ class HandEye:
 
     def report(self) -> dict:
         t, q = self.T_gripper_cam[:3, 3], matrix_to_quat(self.T_gripper_cam[:3, :3])
-        return {"translation_m": [round(float(x), 6) for x in t], "rotation_quat_xyzw": [round(x, 8) for x in q],
+        return {"translation_m": [round(float(x), 7) for x in t], "rotation_quat_xyzw": [round(x, 10) for x in q],
                 "method": self.method, "views": self.views,
                 "residual_translation_mm_rms": round(float(np.sqrt(np.mean(self.residual_mm ** 2))), 4),
                 "residual_translation_mm_max": round(float(self.residual_mm.max()), 4),
@@ -113,6 +113,18 @@ def calibrate_hand_eye(T_base_gripper: list, T_cam_target: list, method: str = "
     return HandEye(X, method, len(targets), res_mm, res_deg)
 
 
+def camera_pose(T_base_gripper, T_gripper_cam) -> np.ndarray:
+    """T_table_cam for an arm pose: what `scan` needs per view on the real cell."""
+    from ..scene import ROBOT_BASE
+    return make_T(t=ROBOT_BASE) @ np.asarray(T_base_gripper) @ np.asarray(T_gripper_cam)
+
+
+def gripper_pose(T_table_cam, T_gripper_cam) -> np.ndarray:
+    """T_base_gripper that puts the camera at T_table_cam (e.g. sim_twin.camera.scan_poses())."""
+    from ..scene import ROBOT_BASE
+    return make_T(t=-np.asarray(ROBOT_BASE)) @ np.asarray(T_table_cam) @ inv(np.asarray(T_gripper_cam))
+
+
 # -- the [camera.hand_eye] table of a cell config file -----------------------------------------------
 def _toml_value(v) -> str:
     if isinstance(v, bool):
@@ -139,7 +151,8 @@ def write_hand_eye(path: str, values: dict):
             raise PerceptionError(f"{path}: not valid TOML ({e}); not touching it") from None
     # drop the old table: from its header up to the next table header
     text = re.sub(r"(?ms)^\[camera\.hand_eye\][^\n]*\n.*?(?=^\s*\[|\Z)", "", text).rstrip()
-    body = "[camera.hand_eye]\n# eye-in-hand: camera pose in the gripper frame (T_gripper_cam), written by `cell calibrate`\n"
+    body = ("[camera.hand_eye]\n"
+            "# eye-in-hand: camera pose in the gripper frame (T_gripper_cam), written by `cell calibrate`\n")
     body += "".join(f"{k} = {_toml_value(v)}\n" for k, v in values.items())
     text = (text + "\n\n" if text else "") + body
     data = tomllib.loads(text)

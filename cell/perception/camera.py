@@ -227,10 +227,12 @@ class BagSource(_PipelineSource):
 class SoftwareDeviceSource(_RsFrames):
     """A pyrealsense2 software device: `feed(colour, depth)` or a `provider()` returning
     (colour, depth) per read; frames come back synced and aligned like a real camera's.
-    Depth is quantised to z16 in `depth_units` (the D435 default is 1 mm)."""
+    Depth is quantised to z16 in `depth_units` (the D435 default is 1 mm). With `record`
+    (a .db3 path: librealsense 2.59 records rosbag2) the frames are also recorded, for
+    BagSource to play back."""
 
     def __init__(self, intrinsics: Intrinsics = D435_COLOUR, provider=None, depth_units: float = 0.001,
-                 fps: int = 30):
+                 fps: int = 30, record: str | None = None):
         rs = load_rs()
         self.intrinsics, self.provider, self.depth_units, self._fps = intrinsics, provider, depth_units, fps
         self._dev = rs.software_device()
@@ -245,10 +247,18 @@ class SoftwareDeviceSource(_RsFrames):
         self._dprof.register_extrinsics_to(self._cprof, ext)
         self._dev.create_matcher(rs.matchers.default)
         self._sync = rs.syncer()
-        self._ds.open(self._dprof)
-        self._cs.open(self._cprof)
-        self._ds.start(self._sync)
-        self._cs.start(self._sync)
+        self._rec = None
+        if record:
+            if not record.endswith(".db3"):
+                raise UsageError(f"software device: recordings are .db3 files, got {record}")
+            self._rec = rs.recorder(record, self._dev)
+            self._streaming = self._rec.query_sensors()        # depth, colour: frames pass the recorder
+        else:
+            self._streaming = [self._ds, self._cs]
+        for sensor, prof in zip(self._streaming, (self._dprof, self._cprof)):
+            sensor.open(sensor.get_stream_profiles()[0] if record else prof)
+        for sensor in self._streaming:
+            sensor.start(self._sync)
         self._setup_align()
         self._n = 0
         self._last = None
@@ -297,15 +307,14 @@ class SoftwareDeviceSource(_RsFrames):
         raise Fault("software device: framesets keep arriving without depth")
 
     def close(self):
-        for s in (getattr(self, "_ds", None), getattr(self, "_cs", None)):
-            if s is None:
-                continue
+        for s in getattr(self, "_streaming", None) or []:
             try:
                 s.stop()
                 s.close()
             except RuntimeError:
                 pass
-        self._ds = self._cs = None
+        self._streaming = None
+        self._rec = None           # dropping the recorder finishes the file
 
 
 class ArraySource(FrameSource):

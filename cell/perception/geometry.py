@@ -81,9 +81,10 @@ def yaw_of(R) -> float:
 
 
 def angle_between(Ra, Rb) -> float:
-    """Rotation angle of Ra^T Rb in radians."""
-    c = (np.trace(Ra.T @ Rb) - 1) / 2
-    return math.acos(max(-1.0, min(1.0, c)))
+    """Rotation angle of Ra^T Rb in radians (atan2 form: exact for small angles too)."""
+    M = np.asarray(Ra).T @ np.asarray(Rb)
+    s = 0.5 * np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    return math.atan2(s, (np.trace(M) - 1) / 2)
 
 
 def rotvec(R) -> np.ndarray:

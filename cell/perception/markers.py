@@ -35,6 +35,9 @@ class MarkerObs:
     normal_err_deg: float        # corner-pose normal vs depth normal (nan without depth)
 
 
+BORDER_PX = 2.0             # a marker with a corner this close to the image edge may be cut
+
+
 def make_detector(config: PerceptionConfig):
     try:
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config.dictionary))
@@ -42,6 +45,9 @@ def make_detector(config: PerceptionConfig):
         raise PerceptionError(f"ArUco dictionary {config.dictionary!r} is unknown to OpenCV") from None
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    # OpenCV's border test rejected small slanted markers 10+ px inside the image (measured on
+    # the twin's cliff markers at 50 deg); `detect` drops markers cut by the border itself
+    params.minDistanceToBorder = 0
     return cv2.aruco.ArucoDetector(d, params)
 
 
@@ -56,7 +62,10 @@ def detect(detector, colour: np.ndarray, refine: bool = True):
     corners, ids, _ = detector.detectMarkers(grey)
     if ids is None:
         return []
+    h, w = grey.shape[:2]
     out = [(int(i), c.reshape(4, 2).astype(np.float64)) for i, c in zip(ids.ravel(), corners)]
+    out = [(i, c) for i, c in out if c.min() >= BORDER_PX and c[:, 0].max() <= w - 1 - BORDER_PX
+           and c[:, 1].max() <= h - 1 - BORDER_PX]
     if refine:
         g = grey.astype(np.float32)
         out = [(i, refine_on_edges(g, c, detector.getDictionary().markerSize + 2)) for i, c in out]

@@ -2,7 +2,9 @@
 the truth the twin knows."""
 from __future__ import annotations
 
+import json
 import math
+import os
 
 import numpy as np
 
@@ -36,14 +38,26 @@ def compare(est: Scene, truth: Scene) -> dict:
 
 
 def scan_twin_detailed(world, seed: int = 0, noise=None, config: PerceptionConfig | None = None,
-                       realsense: bool = True, poses=None, camera=None) -> tuple:
-    """(ScanResult, report, truth) for a twin World; `camera` reuses a TwinCamera."""
+                       realsense: bool = True, poses=None, camera=None, record_dir: str | None = None) -> tuple:
+    """(ScanResult, report, truth) for a twin World; `camera` reuses a TwinCamera;
+    `record_dir` keeps the frames (view<k>.db3 + views.json, for `cell scan --views`)."""
     from ..sim_twin.camera import TwinCamera, scan_poses
     cfg = config or PerceptionConfig()
     cam = camera or TwinCamera(world, noise=noise, config=cfg, seed=seed)
     truth = world.read_scene()
     expected = [m for m in world.marker_ids if m is not None]
-    sources = [(cam.source(T, realsense=realsense), T) for T in (poses or scan_poses())]
+    poses = poses or scan_poses()
+    files = [None] * len(poses)
+    if record_dir:
+        os.makedirs(record_dir, exist_ok=True)
+        files = [os.path.join(record_dir, f"view{k}.db3") for k in range(len(poses))]
+        for f in files:
+            if os.path.exists(f):
+                os.remove(f)
+        with open(os.path.join(record_dir, "views.json"), "w") as fh:
+            json.dump([{"file": os.path.basename(f), "pose": T.tolist()} for f, T in zip(files, poses)], fh, indent=1)
+        realsense = True
+    sources = [(cam.source(T, realsense=realsense, record=f), T) for T, f in zip(poses, files)]
     try:
         res: ScanResult = scan_detailed(sources, cfg, expected_blocks=expected)
     finally:

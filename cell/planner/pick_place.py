@@ -1,9 +1,11 @@
 """One instruction -> fetch, close, transfer, release, lift, home (FACTS §7), or a named failure.
 
-For each grasp candidate (nearest pre-grasp first) every hand pose the instruction needs is
-solved before any path is planned: pre-grasp, grasp, lift (LIFT up from the grasp, block in
-hand), pre-place (PRE_PLACE above the place pose: the place descends along -z), place, and
-retreat (RETREAT up from the place, hand open). A candidate failing there costs only IK.
+For each grasp candidate (nearest pre-grasp first) and each way to put the block down (the
+target box under the block's 8 symmetries: a standing pier can be set down from the robot's
+side or from either end of the valley, all the same box) every hand pose is solved before
+any path is planned: pre-grasp, grasp, lift (LIFT up from the grasp, block in hand),
+pre-place (PRE_PLACE above the place pose: the place descends along -z), place, and retreat
+(RETREAT up from the place, hand open). A candidate failing there costs only IK.
 Then each phase gets a joint path (motion.py), a trajectory (timing.py) and the per-sample
 check; the first candidate that passes everything is the plan. Otherwise the failure of the
 candidate that got furthest is returned, with its phase.
@@ -18,8 +20,8 @@ import numpy as np
 
 from ..scene import Scene
 from .failures import Failure, PlanFailure
-from .frames import inv, pose, trans
-from .grasps import MIN_FLANGE_Z, Grasp, feasible_grasps
+from .frames import inv, pos_quat, pose, trans
+from .grasps import MIN_FLANGE_Z, NAMES, SYMMETRIES, Grasp, feasible_grasps
 from .motion import CollisionChecker, MotionPlanner, PlannerSettings
 from .robot import Limits, Robot
 from .timing import DEFAULT_RATE, Trajectory, time_path, validate
@@ -28,7 +30,7 @@ PHASES = ("fetch", "close", "transfer", "release", "lift", "home")
 MIN_TARGET_Z = 0.045      # FACTS §7: targets lower than this are raised to it
 LIFT = 0.05               # m up from the grasp before the transfer
 PRE_PLACE = (0.07, 0.05)  # m above the place pose (the lower one near the edge of the reach)
-RETREAT = (0.07, 0.05)    # m up from the place pose after the release
+RETREAT = (0.07, 0.05)    # m up (or back along the approach) from the place pose after the release
 OFFSET_MARGIN = 0.03      # an off-centre grasp keeps the pads (3 cm wide) this far inside the ends
 
 
@@ -66,6 +68,8 @@ class PlanResult:
     instruction: Instruction | None = None
     block_in_hand: np.ndarray | None = None    # block pose in the flange frame while held
     detail: str = ""
+    placed: tuple | None = None                # (pos, quat) the block is put at: the target,
+                                               # or the same box under one of its symmetries
 
     @property
     def duration(self) -> float:
@@ -126,16 +130,21 @@ class PickPlacePlanner:
         best_tried = False                   # best is still the no-grasp placeholder
         result = None
         for g in grasps:
-            if time.perf_counter() - t0 > self.max_time:
+            for option in self._place_options(ins, g, stats):
+                if time.perf_counter() - t0 > self.max_time:
+                    break
+                stats["candidates"] += 1
+                try:
+                    if isinstance(option, _Fail):
+                        raise option
+                    result = self._plan_grasp(scene, ins, g, q0, option, stats)
+                    break
+                except _Fail as f:
+                    rejected.append((g.name, f.failure.value, f"{f.phase}: {f.detail}"))
+                    if not best_tried or PHASES.index(f.phase) > PHASES.index(best.phase):
+                        best, best_tried = f, True   # the first candidate to get furthest
+            if result is not None or time.perf_counter() - t0 > self.max_time:
                 break
-            stats["candidates"] += 1
-            try:
-                result = self._plan_grasp(scene, ins, g, q0, stats)
-                break
-            except _Fail as f:
-                rejected.append((g.name, f.failure.value, f"{f.phase}: {f.detail}"))
-                if not best_tried or PHASES.index(f.phase) > PHASES.index(best.phase):
-                    best, best_tried = f, True   # the first candidate to get furthest
         self.checker.sync(scene)      # leave the planning world as the scene says
         stats["time"] = time.perf_counter() - t0
         stats["checks"] = self.checker.checks - c0
@@ -163,26 +172,64 @@ class PickPlacePlanner:
                 if k == len(heights) - 1:
                     raise
 
+    def _retreat(self, T_place, q_place):
+        """Up from the open hand, or (when that collides: a side grasp) back along the approach."""
+        fail = None
+        for T in [trans(z=h) @ T_place for h in RETREAT] + [T_place @ trans(z=-h) for h in RETREAT]:
+            try:
+                q = self._ik("lift", "retreat", T, [q_place])
+                self._free("lift", q)
+                return q
+            except _Fail as f:
+                fail = f if fail is None or f.failure == Failure.GOAL_IN_COLLISION else fail
+        raise fail
+
     def _free(self, phase, *qs):
         for q in qs:
             why = self.checker.collision(q)
             if why:
                 raise _Fail(phase, Failure.GOAL_IN_COLLISION, why)
 
-    def _plan_grasp(self, scene: Scene, ins: Instruction, g: Grasp, q0, stats) -> PlanResult:
-        ck, i = self.checker, ins.index
-        T_place = pose(ins.pos, ins.quat) @ inv(g.block_in_hand)
+    def _place_options(self, ins: Instruction, g: Grasp, stats) -> list:
+        """Ways to put the held block down on the target: the target box pose composed with
+        each of the block's 8 symmetries (the same box), nearest place configuration first.
+        Each is (j, T_block, T_place, q_lift, q_place), or a _Fail when none works."""
+        ck = self.checker
         ti = time.perf_counter()
-        # every configuration first: a candidate that cannot finish costs no planning
+        ck.attach(ins.index, g.block_in_hand)
+        try:
+            q_lift = self._ik("transfer", "lift", trans(z=LIFT) @ g.grasp, [g.q_grasp])
+            self._free("transfer", q_lift)
+        except _Fail as f:
+            return [f]
+        T_target = pose(ins.pos, ins.quat)
+        options, fail = [], None
+        for j, S in enumerate(SYMMETRIES):
+            T_block = T_target @ S
+            T_place = T_block @ inv(g.block_in_hand)
+            try:
+                q_place = self._ik("transfer", "place", T_place, [q_lift, g.q_grasp], restarts=16)
+                self._free("transfer", q_place)
+            except _Fail as f:
+                fail = fail if fail is not None and fail.failure == Failure.GOAL_IN_COLLISION else f
+                continue
+            options.append((float(np.linalg.norm(q_place - q_lift)), j, T_block, T_place, q_lift, q_place))
+        stats["time_ik"] = stats.get("time_ik", 0.0) + time.perf_counter() - ti
+        options.sort(key=lambda o: o[0])
+        return [o[1:] for o in options] or [fail]
+
+    def _plan_grasp(self, scene: Scene, ins: Instruction, g: Grasp, q0, option, stats) -> PlanResult:
+        ck, i = self.checker, ins.index
+        j, T_block, T_place, q_lift, q_place = option
+        placed = pos_quat(T_block)
+        ti = time.perf_counter()
+        # the rest of the configurations before any path: a dead end costs no planning
         ck.attach(i, g.block_in_hand)
-        q_lift = self._ik("transfer", "lift", trans(z=LIFT) @ g.grasp, [g.q_grasp])
-        q_place = self._ik("transfer", "place", T_place, [q_lift, g.q_grasp], restarts=32)
         q_pre = self._ik_up("transfer", "pre-place", T_place, PRE_PLACE, q_place)
-        self._free("transfer", q_lift, q_place, q_pre)
-        ck.detach(ins.pos, ins.quat)
-        q_retreat = self._ik_up("lift", "retreat", T_place, RETREAT, q_place)
+        self._free("transfer", q_pre)
+        ck.detach(*placed)
+        q_retreat = self._retreat(T_place, q_place)
         q_home = self.robot.home_q()
-        self._free("lift", q_retreat)
         self._free("home", q_home)
         stats["time_ik"] = stats.get("time_ik", 0.0) + time.perf_counter() - ti
         # then the paths, in order, each in its own held-block state
@@ -192,11 +239,12 @@ class PickPlacePlanner:
         ck.attach(i, g.block_in_hand)
         segs.append(Segment("transfer", self._phase("transfer", [g.q_grasp, q_lift, q_pre, q_place], stats), None))
         segs.append(Segment("release", None, "open"))
-        ck.detach(ins.pos, ins.quat)
+        ck.detach(*placed)
         segs.append(Segment("lift", self._phase("lift", [q_place, q_retreat], stats), None))
         segs.append(Segment("home", self._phase("home", [q_retreat, q_home], stats), None))
         stats["grasp"] = g.name
-        return PlanResult(True, None, None, segs, stats, ins, g.block_in_hand)
+        stats["place_symmetry"] = NAMES[j]
+        return PlanResult(True, None, None, segs, stats, ins, g.block_in_hand, placed=placed)
 
     def _phase(self, phase, goals, stats) -> Trajectory:
         """Path through the goals (each leg: straight line or RRT-Connect), timed, checked."""

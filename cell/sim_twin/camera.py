@@ -12,7 +12,6 @@ convention), so a marker corner lands where cv2.projectPoints puts it.
 """
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -222,25 +221,26 @@ class TwinCamera:
         d[depth <= 0] = 0.0
         return out_rgb, d
 
-    def source(self, T_table_cam, realsense: bool = True, render=None):
+    def source(self, T_table_cam, realsense: bool = True, render=None, record: str | None = None):
         """A FrameSource looking from T_table_cam: one render, fresh noise per read. With
-        realsense=True the frames go through a pyrealsense2 software device."""
+        realsense=True the frames go through a pyrealsense2 software device (and are
+        recorded to `record`, a .db3 file, when given)."""
         clean = render if render is not None else self.render(T_table_cam)
 
         def provider():
             return self.noisy(*clean)
         if realsense:
-            return SoftwareDeviceSource(self.K, provider)
+            return SoftwareDeviceSource(self.K, provider, record=record)
         return ArraySource(self.K, provider)
 
     def close(self):
+        """Take the marker quads and plates out of the world (a later camera on the same world
+        must not see stale markers) and delete the texture files."""
+        if self.world.cid is not None:
+            for body in list(self._quads.values()) + self._plates:
+                try:
+                    self.world.p.removeBody(body)
+                except Exception:       # the world may already be gone
+                    pass
+        self._quads, self._plates = {}, []
         self._tmp.cleanup()
-
-
-def hand_pose_to_camera(T_base_gripper, T_gripper_cam):
-    """Camera pose in the table frame for an arm pose (gripper in the base frame)."""
-    return make_T(t=np.asarray(ROBOT_BASE)) @ T_base_gripper @ T_gripper_cam
-
-
-def angle_from_vertical_deg(T) -> float:
-    return math.degrees(math.acos(-T[2, 2]))

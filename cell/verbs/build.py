@@ -24,6 +24,12 @@ def add_args(p):
                    help="carry instructions out by motion planning (default) or by teleport")
     p.add_argument("--designer", choices=["policy", "scripted"], default="policy",
                    help="the learned policy (default) or the scripted geometric baseline")
+    p.add_argument("--search", type=int, default=16, metavar="K",
+                   help="simulate K candidate instructions per step in the twin and keep the best "
+                        "(default 16; 1 = the paper's open-loop designer)")
+    p.add_argument("--budget", type=float, default=30.0, metavar="S", help="design search budget per bridge, s")
+    p.add_argument("--ground-truth", action="store_true",
+                   help="(twin) skip perception: the first scan reads the twin's state")
     p.add_argument("--gui", action="store_true")
     p.add_argument("--yes", action="store_true", help="do not ask the operator to confirm motion on hardware")
     p.add_argument("--speed", type=float, default=0.3, help="speed scale on hardware (0-1]")
@@ -43,6 +49,8 @@ def run(args) -> int:
         raise UsageError("--arm xarm needs --ip ADDRESS")
     if not 0 < args.speed <= 1:
         raise UsageError(f"--speed: must be within (0, 1], got {args.speed}")
+    if args.search < 1 or args.budget <= 0:
+        raise UsageError("--search must be >= 1 and --budget > 0")
     if args.out and not args.out.endswith(".mcap"):
         raise UsageError(f"--out: a recording must end in .mcap, got {args.out}")
     scene = scene_from_args(args)
@@ -55,7 +63,9 @@ def run(args) -> int:
     result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,
                        low_level=args.low_level, out=args.out, gui=args.gui, seed=args.seed,
                        yes=args.yes, speed=args.speed, designer=args.designer,
-                       serve_local=local, bus=bus_from_args(args))
+                       serve_local=local, bus=bus_from_args(args),
+                       scan="ground_truth" if args.ground_truth else "perception",
+                       search=1 if args.designer == "scripted" else args.search, budget=args.budget)
     if result.report.fault:
         from ..errors import Fault
         if result.recording:

@@ -83,7 +83,8 @@ def run(args) -> int:
           f"{rep['residual_translation_mm_max']:.3f}), rotation rms {rep['residual_rotation_deg_rms']:.3f} deg "
           f"(max {rep['residual_rotation_deg_max']:.3f})")
     if "error_vs_truth_mm" in info:
-        print(f"against the twin's true mount: {info['error_vs_truth_mm']:.3f} mm, {info['error_vs_truth_deg']:.3f} deg")
+        print(f"against the twin's true mount: {info['error_vs_truth_mm']:.3f} mm, "
+              f"{info['error_vs_truth_deg']:.3f} deg")
     if args.config:
         print(f"written: [camera.hand_eye] in {args.config}")
     return 0

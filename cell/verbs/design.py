@@ -14,6 +14,8 @@ def add_args(p):
     p.add_argument("--policy", default=str(DEFAULT_TELEPORT_POLICY), help="policy folder")
     p.add_argument("--profile", choices=["reference", "fast"], default="reference",
                    help="settle schedule of the twin (default: the reference schedule)")
+    p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
+    p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
     p.add_argument("--json", action="store_true")
 
 
@@ -24,7 +26,12 @@ def run(args) -> int:
     scene = scene_from_args(args)
     designer = Designer(args.policy)
     env = DesignEnv(profile=PROFILES[args.profile], seed=args.seed)
-    steps = dry_run(designer, env, scene)
+    if args.search > 1:
+        from ..designer.search import Search, dry_run as search_dry_run
+        with Search(designer.model, k=args.search, budget_s=args.budget, seed=args.seed) as s:
+            steps = search_dry_run(s, env, scene)
+    else:
+        steps = dry_run(designer, env, scene)
     ok = bool(steps and steps[-1].success)
     rows = []
     for s in steps:
@@ -44,5 +51,5 @@ def run(args) -> int:
                       f"theta {r['theta_deg']:+.1f} deg{'  [bridge stands]' if r['success'] else ''}")
         print(f"verdict: {'bridge stands' if ok else 'no bridge'} after {len(steps)} steps "
               f"(gap {scene.gap * 100:.1f} cm, policy {args.policy})")
-    print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy)) if args.json else "", end="\n" if args.json else "")
+    print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy, search=args.search)) if args.json else "", end="\n" if args.json else "")
     return 0 if ok else 1

@@ -24,6 +24,8 @@ def add_args(p):
     p.add_argument("--tasks-from", metavar="DIR", help="evaluate on the initial scenes of these recordings")
     p.add_argument("--low-level", choices=["teleport", "motion"], default="teleport")
     p.add_argument("--envs", type=int, default=16)
+    p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
+    p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
     p.add_argument("--report", help="write the JSON report here (default: POLICY/eval-<tag>.json)")
     p.add_argument("--png", help="PNG grid of final structures")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
@@ -42,6 +44,8 @@ def run(args) -> int:
         raise UsageError("--blocks: each N must be within 1..7")
     if not (math.isfinite(args.gap_min) and math.isfinite(args.gap_max) and 0 < args.gap_min <= args.gap_max):
         raise UsageError(f"--gap-min/--gap-max: need 0 < min <= max (metres), got {args.gap_min}, {args.gap_max}")
+    if args.search < 1 or args.budget <= 0:
+        raise UsageError("--search must be >= 1 and --budget > 0")
     if args.episodes < 1:
         raise UsageError("--episodes: must be >= 1")
     if args.low_level == "motion":
@@ -58,14 +62,19 @@ def run(args) -> int:
             cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
             share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
-            r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png))
+            if args.search > 1:   # counts a bridge at the first step it stands, as a build does
+                from ..designer.search import evaluate_search
+                r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
+                                    budget_s=args.budget, keep_final=bool(args.png))
+            else:
+                r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png))
             results += r["outcomes"]
             finals += r.get("final_states", [])
     out = summarise(results)
-    out.update(policy=str(args.policy), low_level=args.low_level, gap=[args.gap_min, args.gap_max],
+    out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
                seed=args.seed, blocks=ns)
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
-           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}")
+           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
     try:
         report.write_text(json.dumps(out, indent=1))

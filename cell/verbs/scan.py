@@ -2,7 +2,8 @@
 
     cell scan --twin --seed S      the twin's camera at the scan viewpoints; prints the estimate
                                    and its difference from the truth
-    cell scan --views views.json   recorded views: [{"bag": "v0.bag", "pose": 4x4 T_table_cam}, ...]
+    cell scan --views views.json   recorded views: [{"file": "view0.db3", "pose": 4x4 T_table_cam}, ...]
+                                   (.db3 / .bag RealSense recordings; `--twin --record DIR` writes them)
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ def add_args(p):
     add_task_args(p)
     p.add_argument("--noise", choices=("default", "none", "high"), default="default", help="twin camera noise")
     p.add_argument("--direct", action="store_true", help="twin frames straight from the render (no pyrealsense2)")
+    p.add_argument("--record", metavar="DIR", help="twin: keep the frames as RealSense recordings + views.json")
     p.add_argument("--threshold", type=float, default=None, help="fail when a block's confidence is below this")
     p.add_argument("--json", action="store_true", help="print the estimate and the report as JSON")
 
@@ -32,7 +34,8 @@ def _recorded(path):
         with open(path) as f:
             views = json.load(f)
         base = os.path.dirname(os.path.abspath(path))
-        return [(BagSource(os.path.join(base, v["bag"])), np.asarray(v["pose"], float)) for v in views]
+        return [(BagSource(os.path.join(base, v.get("file") or v["bag"])), np.asarray(v["pose"], float))
+                for v in views]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise UsageError(f"--views {path}: {e}") from None
 
@@ -47,8 +50,11 @@ def run(args) -> int:
         from ..sim_twin.world import REFERENCE, World
         truth = scene_from_args(args)
         world = World(truth, REFERENCE, full=True, seed=args.seed)
-        est, report = scan_twin(world, args.seed, noise_model(args.noise), realsense=not args.direct)
+        est, report = scan_twin(world, args.seed, noise_model(args.noise), realsense=not args.direct,
+                                record_dir=args.record)
         world.close()
+    elif args.record:
+        raise UsageError("--record: only with --twin")
     elif args.views:
         sources = _recorded(args.views)
         try:

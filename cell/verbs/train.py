@@ -71,7 +71,7 @@ def _config_from_args(args):
         raise UsageError(str(e)) from None
     if not 0 <= args.mix <= 1:
         raise UsageError(f"--mix: a probability in [0, 1], got {args.mix}")
-    return TrainConfig(recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
+    return TrainConfig(hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,

@@ -4,11 +4,10 @@ import pytest
 
 from cell.drivers.base import DriverError, ErrorCode, execute_plan
 from cell.drivers.twin import TwinArm
-from cell.planner.pick_place import PickPlacePlanner, PlanResult, Segment
+from cell.planner.pick_place import PickPlacePlanner, PlanResult
 from cell.planner.robot import Limits
 from cell.planner.timing import time_path
 from cell.scene import make_scene
-from cell.sim_twin.world import World, REFERENCE
 
 PIER = (0, (1.3, 0.6, 0.1), (0.7071067811865476, 0.0, 0.0, 0.7071067811865476))
 

@@ -1,12 +1,10 @@
 """Collision checking (arm, held block, self) and joint-space paths."""
-import math
-
 import numpy as np
 import pytest
 
 from cell.planner.failures import Failure, PlanFailure
-from cell.planner.frames import inv, pose
-from cell.planner.grasps import SYMMETRIES, feasible_grasps, hand_in_block
+from cell.planner.frames import pose
+from cell.planner.grasps import SYMMETRIES, feasible_grasps
 from cell.planner.kinematics import JOINT_LIMITS
 
 

@@ -14,8 +14,10 @@ from cell.planner.timing import limit_violation
 from conftest import PIER
 
 
-def _angle(q1, q2):
-    return 2 * math.acos(min(1.0, abs(float(np.dot(q1, q2)))))
+def _errors(pos, quat, target):
+    """(m, rad) from the target, the angle up to the block's symmetries (the same box)."""
+    from cell.bench.plan import pose_error
+    return pose_error(pos, quat, target[1], target[2])
 
 
 def test_simple_pick_and_place_lands_on_target_in_the_twin(planner, simple_scene):
@@ -34,8 +36,11 @@ def test_simple_pick_and_place_lands_on_target_in_the_twin(planner, simple_scene
         ex = execute_plan(arm, r)
         assert ex.ok, ex
         pos, quat = arm.p.getBasePositionAndOrientation(arm.world.blocks[0])
-        assert np.linalg.norm(np.subtract(pos, PIER[1])) < 0.01
-        assert _angle(quat, PIER[2]) < math.radians(3)
+        dp, da = _errors(pos, quat, PIER)
+        assert dp < 0.01 and da < math.radians(3)
+        # the block went where the plan said: the target box, maybe under a symmetry
+        np.testing.assert_allclose(r.placed[0], PIER[1], atol=1e-9)
+        assert _errors(*r.placed, PIER)[1] < 1e-6
         assert not arm.state().holding
         np.testing.assert_allclose(arm.state().joints, planner.robot.home_q(), atol=0.01)
     finally:

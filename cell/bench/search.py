@@ -1,0 +1,353 @@
+"""`cell bench search`: design search against its baselines on the headline distribution.
+
+Tasks: 7 blocks, gap [0.55, 0.75] m, drawn with evaluation seeds (EVAL_SEED_BASE, disjoint
+from training; task i is what `cell eval` env i meets first). Low level: teleport. Every
+designer designs a whole sequence in FAST copies of the twin (exact replay); the sequence is
+then carried out in an independent FAST twin (restored before each step, as a fresh scan
+would be) and that twin's verdict is the result. A bridge counts when it stands after some
+step <= 30 (the build loop stops at the first verified bridge; FACTS §8 instead reads the
+verdict at step 30). Standing sequences are also replayed open loop under the REFERENCE
+settle schedule (the `cell build` twin) as a transfer check.
+
+Rows: the open-loop policy (argmax, K=1, baseline a = search K=1), the search for each K,
+the scripted designer (b) and its plan snapped to the action bins, random instructions with
+the search's budget (c), and the expensive offline search (d) on a subset, the ceiling: a
+task is solvable when (d) or any row solves it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..paths import DEFAULT_TELEPORT_POLICY, DOCS
+from ..tasks import HEADLINE
+
+MD_START, MD_END = "<!-- bench:search:start -->", "<!-- bench:search:end -->"
+
+
+def add_args(p):
+    p.add_argument("--episodes", type=int, default=100, help="tasks (>= 100 for the headline figure)")
+    p.add_argument("--ks", default="1,4,16,64", help="candidates per step, argmax included (1 = open loop)")
+    p.add_argument("--beam", type=int, default=1, help="beam width of the search rows")
+    p.add_argument("--budget", type=float, default=30.0, help="search budget, wall-clock seconds per bridge")
+    p.add_argument("--random-ks", help="K of the random-instruction rows (default: the largest --ks; 0: none)")
+    p.add_argument("--ceiling-episodes", type=int, default=20, help="subset for the ceiling (0: none)")
+    p.add_argument("--ceiling-k", type=int, default=128)
+    p.add_argument("--ceiling-beam", type=int, default=4)
+    p.add_argument("--ceiling-budget", type=float, default=None, help="seconds per task (default: none)")
+    p.add_argument("--horizon", type=int, default=30, help="design steps (30 = the MDP's horizon)")
+    p.add_argument("--policy", default=str(DEFAULT_TELEPORT_POLICY), help="policy folder")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (tasks) and search seed")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="tasks designed in parallel")
+    p.add_argument("--no-reference", action="store_true", help="skip the REFERENCE replay of standing bridges")
+    p.add_argument("--md", default=str(DOCS / "search.md"), help="markdown file to put the table in ('' = none)")
+    p.add_argument("--png", default=str(DOCS / "search.png"), help="bar chart ('' = none)")
+    p.add_argument("--json", action="store_true", help="last line: one JSON object")
+
+
+# -- tasks ----------------------------------------------------------------------------------------
+def task_state(i: int, seed: int = 0) -> np.ndarray:
+    """Task i of the bench: the first episode `cell eval` env i would meet (same seeding)."""
+    from ..designer.search import eval_task_state
+    return eval_task_state(i, seed)
+
+
+# -- variants -------------------------------------------------------------------------------------
+def variants(args) -> list:
+    """[(name, spec)]; spec is what a worker needs to build the designer."""
+    ks = _ints(args.ks, "--ks")
+    rks = [max(ks)] if args.random_ks is None else [k for k in _ints(args.random_ks, "--random-ks") if k > 0]
+    out = [("open loop (a), K=1", dict(kind="open"))]
+    out += [(f"search K={k}" + (f" B={args.beam}" if args.beam > 1 else ""),
+             dict(kind="search", k=k, beam=args.beam, budget=args.budget)) for k in ks if k > 1]
+    out += [("scripted (b)", dict(kind="scripted")), ("scripted, snapped to bins", dict(kind="scripted_q"))]
+    out += [(f"random K={k} (c)", dict(kind="random", k=k, beam=args.beam, budget=args.budget)) for k in rks]
+    return out
+
+
+def _ints(text, flag):
+    from ..errors import UsageError
+    try:
+        v = [int(x) for x in str(text).split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{flag}: expected comma-separated integers, got {text}") from None
+    if not v or any(k < 0 for k in v):
+        raise UsageError(f"{flag}: expected integers >= 0, got {text}")
+    return v
+
+
+_W = {}
+
+
+def _init(policy, seed, horizon, reference):
+    import torch
+    torch.set_num_threads(1)          # 9-token forwards: threads only add contention
+    from ..designer.policy_file import load_policy
+    _W.update(model=load_policy(policy)[0], seed=seed, horizon=horizon, reference=reference, made={})
+
+
+def _designer(name, spec):
+    from ..designer import baselines
+    from ..designer.search import Search
+    made = _W["made"]
+    if name not in made:
+        m, seed, h = _W["model"], _W["seed"], _W["horizon"]
+        kind = spec["kind"]
+        if kind == "open":
+            d = baselines.open_loop(m, seed=seed, horizon=h)
+        elif kind == "search":
+            d = Search(m, k=spec["k"], beam=spec["beam"], budget_s=spec["budget"], workers=0, seed=seed, horizon=h)
+        elif kind == "random":
+            d = baselines.random_search(m, spec["k"], budget_s=spec["budget"], seed=seed, beam=spec["beam"], horizon=h)
+        elif kind == "scripted":
+            d = baselines.Scripted()
+        elif kind == "scripted_q":
+            d = baselines.Scripted(quantize=True)
+        elif kind == "ceiling":
+            d = baselines.Ceiling(m, k=spec["k"], beam=spec["beam"], seed=seed, budget_s=spec["budget"])
+            d.search.horizon = h
+        else:
+            raise ValueError(kind)
+        made[name] = d
+    return made[name]
+
+
+def _job(job):
+    name, spec, i = job
+    from ..designer.env import DesignEnv
+    from ..designer.search import carry_out, restore, simulate
+    from ..sim_twin.world import FAST, REFERENCE
+    state0 = task_state(i, _W["seed"])
+    d = _designer(name, spec)
+    r = d.design(state0)
+    # carry the sequence out in an independent twin: restored before each step (a fresh scan)
+    twin = DesignEnv(profile=FAST, seed=1)
+    s, verified, predicted_ok = state0, False, True
+    for st, a in zip(r.states, r.actions):
+        predicted_ok &= bool(np.array_equal(st, s))
+        o = simulate(twin, s, a)
+        s, verified = o.state, o.success
+    twin.world.close()
+    predicted_ok &= bool(np.array_equal(s, r.final_state)) and verified == r.success
+    ref = None
+    if _W["reference"] and verified:   # the same instructions, open loop, authors' settle schedule
+        env = DesignEnv(profile=REFERENCE, seed=2)
+        restore(env, state0)
+        ok = False
+        for a in r.actions:
+            ok = carry_out(env, a).success
+        ref = bool(ok)
+        env.world.close()
+    return dict(variant=name, task=i, success=bool(verified), predicted_match=predicted_ok, steps=r.steps,
+                design_s=r.design_s, sims=r.sims, budget_exhausted=bool(r.info.get("budget_exhausted")),
+                source=r.info.get("source") or r.info.get("solved_by"), solved_by=r.info.get("solved_by"),
+                reference=ref)
+
+
+# -- run --------------------------------------------------------------------------------------------
+def run(args) -> int:
+    from ..designer.evaluate import wilson
+    from ..designer.policy_file import read_card
+    from ..errors import UsageError
+    if args.episodes < 1:
+        raise UsageError("--episodes: must be >= 1")
+    if args.budget is not None and args.budget < 0:
+        raise UsageError("--budget: seconds >= 0")
+    if not 1 <= args.horizon <= 30:
+        raise UsageError("--horizon: 1..30")
+    card = read_card(args.policy)
+    rows = variants(args)
+    n_ceil = min(args.ceiling_episodes, args.episodes)
+    ceil_name = f"ceiling (d), K={args.ceiling_k} B={args.ceiling_beam}"
+    ceil_spec = dict(kind="ceiling", k=args.ceiling_k, beam=args.ceiling_beam, budget=args.ceiling_budget)
+    jobs = [(ceil_name, ceil_spec, i) for i in range(n_ceil)]
+    order = sorted(rows, key=lambda r: -(r[1].get("k", 0)))          # expensive rows first
+    jobs += [(name, spec, i) for name, spec in order for i in range(args.episodes)]
+    t0 = time.monotonic()
+    results = []
+    initargs = (args.policy, args.seed, args.horizon, not args.no_reference)
+    if args.jobs <= 1:
+        _init(*initargs)
+        for j, job in enumerate(jobs):
+            results.append(_job(job))
+            _progress(j + 1, len(jobs), t0, args.json)
+    else:
+        import multiprocessing as mp
+        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(args.jobs, initializer=_init, initargs=initargs) as pool:
+            for j, res in enumerate(pool.imap_unordered(_job, jobs)):
+                results.append(res)
+                _progress(j + 1, len(jobs), t0, args.json)
+    wall = time.monotonic() - t0
+
+    by = {}
+    for r in results:
+        by.setdefault(r["variant"], []).append(r)
+    subset = set(range(n_ceil))
+    solved = {r["task"] for r in results if r["task"] in subset and r["success"]}
+    table = []
+    for name, spec in rows + ([(ceil_name, ceil_spec)] if n_ceil else []):
+        rs = sorted(by.get(name, []), key=lambda r: r["task"])
+        k = sum(r["success"] for r in rs)
+        n = len(rs)
+        ts = np.array([r["design_s"] for r in rs]) if rs else np.zeros(1)
+        sub = [r for r in rs if r["task"] in subset]
+        refs = [r["reference"] for r in rs if r["reference"] is not None]
+        table.append(dict(
+            designer=name, k=spec.get("k", 1 if spec["kind"] == "open" else None), beam=spec.get("beam"),
+            budget_s=spec.get("budget"), episodes=n, successes=k, success_rate=k / max(n, 1),
+            ci95=list(wilson(k, n)),
+            subset_successes=sum(r["success"] for r in sub), subset=len(sub),
+            of_solvable=(sum(r["success"] for r in sub) / len(solved)) if solved and sub else None,
+            design_s_median=float(np.median(ts)), design_s_p95=float(np.percentile(ts, 95)),
+            sims_mean=float(np.mean([r["sims"] for r in rs])) if rs else 0.0,
+            steps_mean=float(np.mean([r["steps"] for r in rs])) if rs else 0.0,
+            budget_exhausted=sum(r["budget_exhausted"] for r in rs),
+            predicted_mismatch=sum(not r["predicted_match"] for r in rs),
+            reference_stands=(sum(refs), len(refs)),
+            solved_by=_count([r["solved_by"] for r in rs]) if spec["kind"] == "ceiling" else None))
+    out = dict(policy=str(args.policy), policy_env_steps=(card.get("training") or {}).get("env_steps"),
+               policy_saved=card.get("saved"), episodes=args.episodes, ceiling_subset=n_ceil,
+               solvable=len(solved), solvable_fraction=(len(solved) / n_ceil) if n_ceil else None,
+               seed=args.seed, horizon=args.horizon, budget_s=args.budget, jobs=args.jobs,
+               cpus=os.cpu_count(), wall_s=wall, command=_command(args), rows=table,
+               tasks={r["designer"]: [x["success"] for x in sorted(by[r["designer"]], key=lambda x: x["task"])]
+                      for r in table if r["designer"] in by})
+    md = markdown(out)
+    if args.md:
+        write_md(Path(args.md), md)
+    if args.png:
+        plot(out, Path(args.png))
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(md)
+        if args.md:
+            print(f"table: {args.md}")
+        if args.png:
+            print(f"chart: {args.png}")
+    return 0
+
+
+def _count(xs):
+    c = {}
+    for x in xs:
+        c[str(x)] = c.get(str(x), 0) + 1
+    return c
+
+
+def _progress(j, n, t0, quiet):
+    if j == n or j % 10 == 0:
+        print(f"[bench search] {j}/{n} designs, {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+
+
+def _command(args) -> str:
+    """The exact command line, rebuilt from the parsed arguments."""
+    parts = ["cell bench search", f"--episodes {args.episodes}", f"--ks {args.ks}"]
+    if args.beam != 1:
+        parts.append(f"--beam {args.beam}")
+    parts.append(f"--budget {args.budget:g}")
+    if args.random_ks is not None:
+        parts.append(f"--random-ks {args.random_ks}")
+    parts += [f"--ceiling-episodes {args.ceiling_episodes}", f"--ceiling-k {args.ceiling_k}",
+              f"--ceiling-beam {args.ceiling_beam}"]
+    if args.ceiling_budget is not None:
+        parts.append(f"--ceiling-budget {args.ceiling_budget:g}")
+    if args.horizon != 30:
+        parts.append(f"--horizon {args.horizon}")
+    if Path(args.policy).resolve() != DEFAULT_TELEPORT_POLICY.resolve():
+        parts.append(f"--policy {args.policy}")
+    parts += [f"--seed {args.seed}", f"--jobs {args.jobs}"]
+    if args.no_reference:
+        parts.append("--no-reference")
+    return " ".join(parts)
+
+
+# -- reports ------------------------------------------------------------------------------------------
+def markdown(out) -> str:
+    lines = [f"Command: `{out['command']}`  ",
+             f"Policy `{out['policy']}` ({out['policy_env_steps']} env steps, saved {out['policy_saved']}); "
+             f"{out['episodes']} headline tasks (7 blocks, gap 0.55-0.75 m, evaluation seeds, seed {out['seed']}); "
+             f"teleport low level; horizon {out['horizon']}; {out['jobs']} tasks in parallel on "
+             f"{out['cpus']} CPUs; wall {out['wall_s'] / 60:.1f} min.  "]
+    if out["ceiling_subset"]:
+        lines.append(f"Ceiling subset: the first {out['ceiling_subset']} tasks; solvable (by the ceiling search or "
+                     f"any row): {out['solvable']}/{out['ceiling_subset']}.")
+    lines += ["", "| designer | K | budget s | success | 95 % CI | subset / solvable | design s median | p95 | "
+              "sims / bridge | budget hit | REFERENCE replay stands |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in out["rows"]:
+        lo, hi = r["ci95"]
+        sub = f"{r['subset_successes']}/{out['solvable']}" if out["ceiling_subset"] and r["subset"] else "—"
+        if r["of_solvable"] is not None:
+            sub += f" ({r['of_solvable']:.2f})"
+        ref = f"{r['reference_stands'][0]}/{r['reference_stands'][1]}" if r["reference_stands"][1] else "—"
+        budget = "—" if r["budget_s"] is None else f"{r['budget_s']:g}"
+        k = "—" if r["k"] is None else (f"{r['k']}" + (f" B{r['beam']}" if (r["beam"] or 1) > 1 else ""))
+        lines.append(f"| {r['designer']} | {k} | {budget} | {r['successes']}/{r['episodes']} "
+                     f"({r['success_rate']:.2f}) | {lo:.2f}-{hi:.2f} | {sub} | {r['design_s_median']:.2f} | "
+                     f"{r['design_s_p95']:.2f} | {r['sims_mean']:.0f} | {r['budget_exhausted']} | {ref} |")
+    bad = sum(r["predicted_mismatch"] for r in out["rows"])
+    lines += ["", f"Simulated outcome vs the independent twin: {bad} mismatches over "
+              f"{sum(r['episodes'] for r in out['rows'])} designs."]
+    ceil = [r for r in out["rows"] if r["solved_by"]]
+    if ceil:
+        lines.append(f"Ceiling tasks solved by: {ceil[0]['solved_by']}.")
+    return "\n".join(lines) + "\n"
+
+
+def write_md(path: Path, block: str):
+    text = path.read_text() if path.exists() else "# Design search\n\n"
+    body = f"{MD_START}\n{block}{MD_END}"
+    if MD_START in text and MD_END in text:
+        a, rest = text.split(MD_START, 1)
+        _, b = rest.split(MD_END, 1)
+        text = a + body + b
+    else:
+        text = text.rstrip() + "\n\n## Measured\n\n" + body + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def plot(out, path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = out["rows"]
+    names = [r["designer"] for r in rows]
+    rate = np.array([r["success_rate"] for r in rows])
+    lo = rate - np.array([r["ci95"][0] for r in rows])
+    hi = np.array([r["ci95"][1] for r in rows]) - rate
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw=dict(width_ratios=[3, 2]))
+    x = np.arange(len(rows))
+    colours = ["#999" if "ceiling" in n else "#c07030" if "scripted" in n else "#7a7" if "random" in n
+               else "#3a6ea5" for n in names]
+    a.bar(x, rate, yerr=[lo, hi], color=colours, capsize=3)
+    if out.get("solvable_fraction") is not None:
+        a.axhline(out["solvable_fraction"], ls="--", c="k", lw=1, label="solvable (ceiling subset)")
+        a.legend(loc="upper left", fontsize=8)
+    a.set_xticks(x, names, rotation=35, ha="right", fontsize=8)
+    a.set_ylim(0, 1.05)
+    a.set_ylabel("bridges standing (95 % CI)")
+    a.set_title(f"headline tasks, teleport ({out['episodes']} tasks)", fontsize=10)
+    med = np.array([max(r["design_s_median"], 1e-4) for r in rows])
+    p95 = np.array([max(r["design_s_p95"], 1e-4) for r in rows])
+    b.bar(x - 0.2, med, 0.4, label="median", color="#3a6ea5")
+    b.bar(x + 0.2, p95, 0.4, label="p95", color="#a5c8e8")
+    b.set_yscale("log")
+    b.set_xticks(x, names, rotation=35, ha="right", fontsize=8)
+    b.set_ylabel("design time per bridge [s]")
+    b.legend(fontsize=8)
+    fig.suptitle(f"cell bench search — policy at {out['policy_env_steps']} env steps", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+__all__ = ["add_args", "run", "task_state", "variants", "markdown"]

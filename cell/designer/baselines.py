@@ -1,0 +1,135 @@
+"""Baselines for the design search (cell bench search), all on the teleport low level.
+
+Every designer here has `.design(state) -> DesignResult` (cell.designer.search): a whole
+instruction sequence carried out step by step in a FAST copy of the twin from `state`
+(exact replay), stopping at the first standing bridge or at the horizon.
+
+(a) `open_loop(model)`  the paper's way: the policy's argmax at every step, no search
+                        (Search with k=1: the argmax rollout itself).
+(b) `Scripted`          cell.designer.scripted.plan: continuous placements from geometry,
+                        carried out in order; no search, no policy.
+(c) `random_search(model, k)`  k uniformly random instructions per step, simulated and ranked
+                        exactly like the search (verdict, then the policy's value head) —
+                        the same budget without the policy's proposals.
+(d) `Ceiling`           an expensive offline search: large k and beam, no time limit, plus
+                        the scripted plan (continuous, and snapped to the action bins) and
+                        the open-loop rollout as candidate sequences. A task any of them
+                        solves is solvable; the fraction is a lower bound on the solvable
+                        fraction, an estimate of the ceiling.
+"""
+from __future__ import annotations
+
+import time
+
+from ..sim_twin.world import scene_from_state
+from . import scripted
+from .env import HORIZON, encode
+from .search import NOOP, DesignResult, LocalSim, Search, as_state
+
+def open_loop(model, seed: int = 0, workers: int = 0, **kw) -> Search:
+    """(a) argmax, k = 1."""
+    return Search(model, k=1, beam=1, budget_s=None, workers=workers, seed=seed, **kw)
+
+def random_search(model, k: int, budget_s: float | None = 30.0, seed: int = 0, workers: int = 0,
+                  beam: int = 1, **kw) -> Search:
+    """(c) k random instructions per step, the same scoring (value head of `model`)."""
+    return Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed, proposer="random",
+                  anchor=False, **kw)
+
+class _Sequence:
+    """Carries out a fixed instruction list from a state, one simulation per step."""
+
+    def __init__(self, sim=None):
+        self.sim = sim or LocalSim()
+
+    def run(self, state, instrs, horizon: int = HORIZON):
+        actions, states, success, sims = [], [], False, 0
+        for ins in instrs[:horizon]:
+            (o,), _ = self.sim.run([(state, ins)])
+            sims += 1
+            actions.append(ins)
+            states.append(state)
+            state = o.state
+            if o.success:
+                success = True
+                break
+        return actions, states, success, state, sims
+
+    def close(self):
+        self.sim.close()
+
+class Scripted:
+    """(b) the scripted geometric designer. `quantize=True` snaps every placement to the
+    policy's action bins (what the learned designer could express)."""
+
+    def __init__(self, quantize: bool = False):
+        self.quantize = quantize
+        self._seq = _Sequence()
+
+    def plan(self, state) -> list:
+        scene, _ = scene_from_state(as_state(state))
+        pls = scripted.plan(scene)
+        if self.quantize:
+            return [encode(p.index, p.y, p.z, p.theta) for p in pls]
+        return pls
+
+    def design(self, state, **_) -> DesignResult:
+        state = as_state(state)
+        t0 = time.monotonic()
+        instrs = self.plan(state)
+        plan_s = time.monotonic() - t0
+        actions, states, success, final, sims = self._seq.run(state, instrs)
+        info = dict(source="scripted" + ("-quantized" if self.quantize else ""), planned=len(instrs),
+                    no_layout=not instrs, budget_exhausted=False)
+        # design time: the plan only; the simulations here are the twin carrying it out
+        return DesignResult(actions, states, success, final, plan_s, sims, info)
+
+    def close(self):
+        self._seq.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+class Ceiling:
+    """(d) expensive offline search: is the task solvable at all (by anything we have)?"""
+
+    def __init__(self, model, k: int = 128, beam: int = 4, seed: int = 0, workers: int = 0,
+                 budget_s: float | None = None):
+        self.search = Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed)
+        self.scripted = Scripted()
+        self.scripted_q = Scripted(quantize=True)
+
+    def design(self, state, **_) -> DesignResult:
+        state = as_state(state)
+        t0 = time.monotonic()
+        tried = {}
+        for name, d in (("scripted", self.scripted), ("scripted-quantized", self.scripted_q)):
+            r = d.design(state)
+            tried[name] = r.success
+            if r.success:
+                return self._done(r, name, tried, t0)
+        r = self.search.design(state)       # the open-loop rollout is its anchor
+        tried["anchor"] = r.info.get("anchor_success")
+        tried["search"] = r.success
+        return self._done(r, r.info.get("source") if r.success else "none", tried, t0)
+
+    @staticmethod
+    def _done(r, source, tried, t0):
+        info = dict(r.info, solved_by=source, tried=tried)
+        return DesignResult(r.actions, r.states, r.success, r.final_state, time.monotonic() - t0, r.sims, info)
+
+    def close(self):
+        self.search.close()
+        self.scripted.close()
+        self.scripted_q.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+__all__ = ["open_loop", "random_search", "Scripted", "Ceiling", "NOOP"]

@@ -1,0 +1,12 @@
+"""An emulated xArm controller at the network boundary, backed by the PyBullet twin.
+
+The real xarm-python-sdk connects to it (control port 502, reports 30001/30002) and drives a
+TwinArm; faults (controller error/warning codes, dropped connections, stalls) can be injected
+and every streamed sample is checked and recorded. See docs/xarm.md.
+"""
+from .controller import EmulatedController
+from .faults import FaultSpec, parse_fault
+from .recording import Recording
+from .server import XArmEmulator
+
+__all__ = ["EmulatedController", "FaultSpec", "Recording", "XArmEmulator", "parse_fault"]

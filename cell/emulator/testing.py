@@ -1,0 +1,58 @@
+"""Test helpers for the emulator (pytest fixtures are imported by tests/emulator/conftest.py and
+tests/drivers/test_xarm*.py): each emulator listens on its own random loopback address, since the
+SDK hard-codes ports 502 and 30001-30003."""
+import random
+import socket
+
+import pytest
+
+
+def free_loopback() -> str:
+    """A 127.x.y.z address with nothing on port 502 (random, so parallel runs do not meet)."""
+    rng = random.Random()
+    for _ in range(50):
+        host = f"127.{rng.randint(100, 250)}.{rng.randint(0, 255)}.{rng.randint(2, 254)}"
+        s = socket.socket()
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, 502))
+            return host
+        except OSError:
+            continue
+        finally:
+            s.close()
+    pytest.skip("no free loopback address with port 502 (binding 502 needs root)")
+
+
+@pytest.fixture
+def emulator():
+    """A factory: emulator(**kw) -> a started XArmEmulator on a fresh loopback address."""
+    from cell.emulator import XArmEmulator
+    made = []
+
+    def make(**kw):
+        emu = XArmEmulator(free_loopback(), **kw).start()
+        made.append(emu)
+        return emu
+    yield make
+    for emu in made:
+        emu.close()
+        emu.controller.close()
+
+
+@pytest.fixture
+def sdk():
+    """factory(host) -> a connected, real xarm.wrapper.XArmAPI (quiet), disconnected afterwards."""
+    from cell.drivers.xarm import _sdk
+    made = []
+
+    def make(host, **kw):
+        import contextlib
+        import io
+        with contextlib.redirect_stdout(io.StringIO()):
+            api = _sdk()(host, is_radian=True, forbid_uds=True, **kw)
+        made.append(api)
+        return api
+    yield make
+    for api in made:
+        api.disconnect()
