@@ -17,8 +17,7 @@ import time
 
 from .designer.env import Placement
 from .errors import Fault
-from .messages import (ARM_STATE, ESTOP, SCENE, ArmState, EStop, Instruction, LogMsg, SceneMsg, Status,
-                       TrajectoryMsg, Verdict)
+from .messages import ARM_STATE, ESTOP, SCENE, ArmState, EStop, Instruction, SceneMsg, Status, TrajectoryMsg
 from .scene import Scene
 
 RPC_SCAN, RPC_EXECUTE = "rpc/scan", "rpc/execute"
@@ -129,16 +128,19 @@ class TwinService:
         self._lock = threading.Lock()
         if low_level == "motion":
             from .drivers.twin import TwinArm
-            self.arm = TwinArm(self.world)
+            self.arm = TwinArm(self.world, seed=seed)
+            self.arm.connect()
         bus.subscribe(ESTOP, self._on_estop)
         bus.serve(RPC_SCAN, self.scan)
         bus.serve(RPC_EXECUTE, self.execute)
         bus.declare_alive("twin")
 
     def _on_estop(self, msg: EStop, key):
+        # only latch here (zenoh's thread): the stepping thread stops the arm within one period
         self.estopped.set()
         if self.arm is not None:
-            self.arm.estop()
+            from .drivers.base import ErrorCode
+            self.arm.error = ErrorCode.ESTOP
 
     def scan(self, _msg) -> SceneMsg:
         """The first scan goes through perception (the twin's RealSense, ArUco markers); later
@@ -167,15 +169,18 @@ class TwinService:
                 self.world.teleport(int(i), (1.3, y, z), (math.sin(theta / 2), 0, 0, math.cos(theta / 2)))
                 self.world.settle()
             else:
-                self.arm.execute_msg(traj, on_state=self._publish_state, stop=self.estopped)
-            if self.estopped.is_set():
-                raise Fault("twin: e-stop during execution; the arm stopped")
+                from .drivers.base import execute_plan
+                from .planner.service import ExecutablePlan
+                self.arm.on_step = self._publish_state
+                res = execute_plan(self.arm, ExecutablePlan(traj))
+                if self.estopped.is_set():
+                    raise Fault("twin: e-stop during execution; the arm stopped")
+                if not res.ok:    # the twin was restored: the step is a no-op
+                    return Status(stage="execute_failed", step=traj.step, elapsed=time.monotonic() - t0,
+                                  detail=f"{res.phase}: {res.error.name if res.error else ''} {res.detail}")
             return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
 
-    def _publish_state(self, q, qd, gripper):
-        self.bus.publish(ARM_STATE, ArmState(t=time.time(), q=list(map(float, q)), qd=list(map(float, qd)),
-                                             gripper=float(gripper)))
-
-    def verdict(self, step: int) -> Verdict:
-        heights, counts = self.world.skyline()
-        return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights], step=step)
+    def _publish_state(self, state):
+        self.bus.publish(ARM_STATE, ArmState(t=time.time(), q=list(map(float, state.joints)),
+                                             qd=list(map(float, state.velocities)), gripper=float(state.gripper),
+                                             error_code=int(state.error_code), warn_code=int(state.warning_code)))

@@ -139,8 +139,8 @@ class Controller:
         t0 = time.monotonic()
         try:
             self.wait_for_components()
-            step = 0
-            while True:
+            for step in range(self.max_steps + 1):   # step: the design step being carried out
+                rep.steps = step
                 self._enter(Stage.SCAN, step, t0)
                 ts = time.monotonic()
                 scan = self._request(Stage.SCAN, "rpc/scan", None)
@@ -151,13 +151,12 @@ class Controller:
                 verdict = verify(scene)
                 verdict.step = step
                 self.bus.publish(VERDICT, verdict)
+                rep.final_scene = scene
                 if verdict.success:
                     rep.verified = True
-                    rep.final_scene = scene
                     self._enter(Stage.DONE, step, t0, "bridge verified")
                     break
-                if step >= self.max_steps:
-                    rep.final_scene = scene
+                if step == self.max_steps:
                     self._enter(Stage.FAILED, step, t0, f"no bridge after {step} design steps")
                     break
                 self._enter(Stage.DESIGN, step, t0, "re-design from the scene as it is" if step else "")
@@ -166,8 +165,6 @@ class Controller:
                                                                              source=scan.source))
                 rep.stages.append((Stage.DESIGN.value, step, time.monotonic() - ts))
                 self.bus.publish(INSTRUCTION, ins)
-                step += 1
-                rep.steps = step
                 if ins.done:      # the designer's no-op: nothing moves, the step counts
                     continue
                 self._enter(Stage.PLAN, step, t0, f"block {ins.block_id} -> y {ins.y:.3f} z {ins.z:.3f}")
@@ -182,8 +179,14 @@ class Controller:
                 self.bus.publish(TRAJECTORY, traj)
                 self._enter(Stage.EXECUTE, step, t0)
                 ts = time.monotonic()
-                self._request(Stage.EXECUTE, "rpc/execute", traj)
+                done = self._request(Stage.EXECUTE, "rpc/execute", traj)
                 rep.stages.append((Stage.EXECUTE.value, step, time.monotonic() - ts))
+                if done.stage == "execute_failed":      # the twin reverted: a no-op step
+                    rep.plan_failures += 1
+                    self.bus.publish("log", LogMsg(level="warning", text=f"execution failed: {done.detail}; "
+                                                   f"the twin reverted, asking the designer again",
+                                                   source="controller"))
+                    continue
                 rep.moves += 1
                 self._enter(Stage.VERIFY, step, t0)
                 self._enter(Stage.NEXT, step, t0)

@@ -137,7 +137,9 @@ class Instruction(Message):
 class TrajectoryMsg(Message):
     """Joint-space samples: q[k] (rad) at t[k] (s from the start), sampled at `rate` Hz.
     mode "teleport" moves the block without the arm (target = [index, y, z, theta]);
-    ok=False: planning failed, `failure` says why (t and q are then empty)."""
+    ok=False: planning failed, `failure` says why (t and q are then empty). A pick-and-place is
+    several segments played in order: each [name, first, last, gripper] names a slice of the
+    samples (first = last = -1 for a gripper-only phase; gripper "open" | "close" | "" after it)."""
     KIND, SCHEMA, KEY = "trajectory", "cell.Trajectory", TRAJECTORY
     t: list
     q: list
@@ -147,6 +149,10 @@ class TrajectoryMsg(Message):
     target: list = field(default_factory=list)
     ok: bool = True
     failure: str = ""
+    qd: list = field(default_factory=list)
+    qdd: list = field(default_factory=list)
+    segments: list = field(default_factory=list)
+    planning_s: float = 0.0
 
 
 @_register

@@ -7,6 +7,7 @@ the disk, and `Recording.problem` says what was wrong (truncated, a corrupt chun
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections import Counter
 from dataclasses import dataclass, field
@@ -16,7 +17,8 @@ from mcap.records import Channel, Chunk, Footer, Message as McapMessage, Metadat
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .errors import UsageError
-from .messages import ArmCommand, Instruction, LogMsg, MessageError, SceneMsg, Status, Verdict, EStop, decode
+from .messages import (EStop, Instruction, LogMsg, MessageError, SceneMsg, Status, TrajectoryMsg,
+                       Verdict, decode)
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -192,35 +194,40 @@ def timeline(rec: Recording) -> list:
 
 
 # -- re-driving the twin ------------------------------------------------------------------------------
-def replay_in_twin(rec: Recording, max_step_s: float = 0.5) -> dict:
-    """Build the full twin from the first recorded scene, play the recorded ArmCommand joint
-    targets (set the joints, step the physics for the recorded time between commands), then
-    compare block positions with the last recorded scene. The twin has no grasp model here:
-    blocks the real run carried will not follow the arm, and show up as divergence."""
+def replay_in_twin(rec: Recording) -> dict:
+    """Rebuild the full twin from the recorded initial scene (the run's task: the twin's truth,
+    not the perceived one), replay the recorded arm commands — every executed trajectory
+    (pick-and-place segments with their gripper actions) or teleport — and report how far the
+    blocks end from the last recorded scene (cm)."""
+    from .drivers.base import execute_plan
+    from .drivers.twin import TwinArm
+    from .planner.service import ExecutablePlan
+    from .scene import Scene
     from .sim_twin.world import REFERENCE, World
-    scene = rec.initial_scene
+    task = rec.run.get("task")
+    scene = Scene.from_dict(task) if isinstance(task, dict) else rec.initial_scene
     if scene is None:
         raise UsageError(f"replay: {rec.path} holds no scene to build the twin from")
-    cmds = rec.of(ArmCommand)
+    executed = {r.msg.step for r in rec.of(Status) if r.msg.stage == "verify"}   # verify follows a done execute
+    trajs = [r.msg for r in rec.of(TrajectoryMsg) if r.msg.ok and r.msg.step in executed]
     world = World(scene, REFERENCE, full=True)
+    arm = None
     try:
-        steps, prev_t = 0, None
-        for r in cmds:
-            if world.robot is not None:
-                world.set_arm(r.msg.q)
-            dt = 0.0 if prev_t is None else min(max(r.t - prev_t, 0.0), max_step_s)
-            n = max(1, round(dt / world.profile.dt))
-            world.step(n)
-            steps, prev_t = steps + n, r.t
-        world.settle()
+        for msg in trajs:
+            if msg.mode == "teleport":
+                i, y, z, th = msg.target
+                world.teleport(int(i), (1.3, y, z), (math.sin(th / 2), 0.0, 0.0, math.cos(th / 2)))
+                world.settle()
+                continue
+            if arm is None:
+                arm = TwinArm(world)
+                arm.connect()
+            execute_plan(arm, ExecutablePlan(msg))
         twin = world.read_scene()
     finally:
         world.close()
     final = rec.final_scene
-    div = {}
     recorded = {b.id: b.pos for b in final.blocks}
-    for b in twin.blocks:
-        if b.id in recorded:
-            div[b.id] = 100 * sum((a - c) ** 2 for a, c in zip(b.pos, recorded[b.id])) ** 0.5
-    return {"commands": len(cmds), "steps": steps, "max_divergence_cm": round(max(div.values(), default=0.0), 2),
+    div = {b.id: 100 * math.dist(b.pos, recorded[b.id]) for b in twin.blocks if b.id in recorded}
+    return {"commands": len(trajs), "max_divergence_cm": round(max(div.values(), default=0.0), 2),
             "divergence_cm": {str(k): round(v, 2) for k, v in div.items()}}

@@ -15,9 +15,12 @@ from ..scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, L, Scene
 from .env import Placement
 
 PIER_W = 2 * BLOCK_HALF_W
+PIER_TOL = 0.004             # |length - L| that still makes a level pier
 MIN_OVERLAP = 0.012          # a deck end needs this much of its support under it
 CLIFF_OVERHANG = 0.02        # how far the first and last decks reach onto the cliff tops
 FACE_CLEARANCE = 0.004       # piers stand clear of the cliff faces
+JOINT_GAP = 0.006            # decks meeting on a pier leave this gap: a gripper can set one down
+                             # next to the other without touching it
 DECK_Z = CLIFF_HEIGHT + BLOCK_HALF_W
 
 
@@ -25,7 +28,8 @@ def layout(scene: Scene):
     """-> (piers [(index, y)], decks [(index, y_centre)], worst overlap) or None."""
     lo, hi = scene.faces
     blocks = list(enumerate(scene.blocks))
-    standard = [i for i, b in blocks if abs(b.length - L) < 1e-6]
+    # a pier must stand level with the cliff tops: standard blocks, within what a scan measures
+    standard = [i for i, b in blocks if abs(b.length - L) < PIER_TOL]
     best = None
     for m in range(0, min(3, len(standard)) + 1):
         piers = standard[:m]
@@ -45,8 +49,8 @@ def _fit(scene, lo, hi, piers, decks):
     start = lo - CLIFF_OVERHANG
     joints, y = [], start
     for ln in lengths[:-1]:
-        y += ln
-        joints.append(y)
+        y += ln + JOINT_GAP
+        joints.append(y - JOINT_GAP / 2)
     end = y + lengths[-1]
     if end < hi + MIN_OVERLAP:
         return None
@@ -54,8 +58,11 @@ def _fit(scene, lo, hi, piers, decks):
     for j in joints:                      # a pier centred under each joint carries both ends
         if not (lo + PIER_W / 2 + FACE_CLEARANCE <= j <= hi - PIER_W / 2 - FACE_CLEARANCE):
             return None
-        worst = min(worst, PIER_W / 2)
-    ys = [j - ln / 2 for j, ln in zip(joints + [end], lengths)]   # deck centres
+        worst = min(worst, PIER_W / 2 - JOINT_GAP / 2)
+    ys, y = [], start                                             # deck centres
+    for ln in lengths:
+        ys.append(y + ln / 2)
+        y += ln + JOINT_GAP
     return [(p, j) for p, j in zip(piers, joints)], list(zip(decks, ys)), worst
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -236,3 +235,89 @@ class SafetyGate:
         if self._robot is not None:
             self._robot.world.close()
             self._robot = self._checker = None
+
+
+class TwinMirror:
+    """The real arm with the twin following it, so the gate's twin is where the arm is.
+
+    Every command runs on the hardware first (its gate dry-runs on the twin's snapshot), then on
+    the twin: a multi-segment plan (fetch, close, transfer, open, ...) is checked segment by
+    segment against a twin that has done the previous segments, held block included. On a
+    hardware failure the twin is put back at the hardware's joints and the error re-raised.
+    It is an `Arm` for `execute_plan` (not transactional: the real arm cannot undo)."""
+
+    transactional = False
+
+    def __init__(self, hw, twin):
+        self.hw, self.twin = hw, twin
+        if getattr(hw, "gate", None) is not None and hw.gate.twin is None:
+            hw.gate.twin = twin
+
+    def connect(self):
+        self.hw.connect()
+        self.sync()
+
+    def sync(self):
+        """The twin's arm where the hardware's is (fingers and any held block untouched)."""
+        q = self.hw.state().joints
+        t = self.twin
+        if float(np.max(np.abs(t.state().joints - q))) > 1e-4:
+            t.world.set_arm(q)
+            t.stop()
+
+    def state(self):
+        return self.hw.state()
+
+    def execute(self, trajectory):
+        try:
+            self.hw.execute(trajectory)
+        except Exception:
+            self.sync()
+            raise
+        self.twin.execute(trajectory)
+        self.sync()
+
+    @property
+    def on_step(self):
+        return self.hw.on_step
+
+    @on_step.setter
+    def on_step(self, fn):
+        self.hw.on_step = fn
+
+    def execute_msg(self, msg, stop=None):
+        """A TrajectoryMsg segment by segment, each on the hardware and then on the twin."""
+        from .xarm import play, segments_of
+        play(self, segments_of(msg, self.hw.limits), stop)
+
+    def gripper_open(self):
+        self.hw.gripper_open()
+        self.twin.gripper_open()
+
+    def gripper_close(self):
+        self.hw.gripper_close()
+        self.twin.gripper_close()
+
+    def gripper_position(self, width):
+        self.hw.gripper_position(width)
+        self.twin.gripper_position(width)
+
+    def stop(self):
+        self.hw.stop()
+        self.sync()
+
+    def estop(self):
+        self.hw.estop()
+        self.twin.estop()
+
+    def clear_error(self, **kw):
+        self.hw.clear_error(**kw)
+        self.twin.clear_error()
+        self.sync()
+
+    def home(self):
+        self.hw.home()
+        self.sync()
+
+    def close(self):
+        self.hw.close()

@@ -23,6 +23,7 @@ GRIP_FORCE = 40.0              # N per finger (the URDF's effort)
 GRIP_STEPS = 120               # 0.5 s at 240 Hz: the fingers travel 4.15 cm at 0.1 m/s
 HOLD_STEPS = 120               # up to 0.5 s holding the last target after a trajectory
 START_TOL = 0.02               # rad: a trajectory must start this close to the arm
+STATE_RATE = 100.0             # Hz: arm states reported while a trajectory plays
 TRACK_TOL = 0.05               # rad: tracking error that aborts a trajectory
 SETTLE = (10, 50, 5)           # after a release: 10 steps, then up to 5 x 50 (FACTS §1.4)
 
@@ -58,6 +59,7 @@ class TwinArm(Arm):
         self.clock = 0.0
         self.connected = False
         self.finger_target = FINGER_OPEN
+        self.on_step = None                # callback(ArmState) at STATE_RATE while a trajectory plays
 
     # -- connection and state ----------------------------------------------------------------
     def connect(self, q=None):
@@ -120,10 +122,16 @@ class TwinArm(Arm):
         if why:
             raise DriverError(ErrorCode.BAD_TRAJECTORY, why)
         n = int(math.ceil(trajectory.duration / self.dt))
+        every = max(1, int(round(1.0 / (STATE_RATE * self.dt))))
         for k in range(1, n + 1):
+            if self.error == ErrorCode.ESTOP:      # latched from another thread: stop within this period
+                self.stop()
+                raise DriverError(ErrorCode.ESTOP, "e-stop during a trajectory")
             qc, qdc = trajectory.at(k * self.dt)
             self._command(qc, qdc)
             self._step()
+            if self.on_step is not None and k % every == 0:
+                self.on_step(self.state())
             q, _ = self._arm()
             err = np.max(np.abs(q - qc))
             if err > TRACK_TOL:

@@ -26,6 +26,8 @@ import contextlib
 import io
 import logging
 import math
+import select
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -130,6 +132,63 @@ def trajectory_from_samples(t, q, limits: Limits | None = None) -> Trajectory:
     return Trajectory(t, q, qd, qdd)
 
 
+def segments_of(msg, limits: Limits | None = None) -> list:
+    """The phases of a TrajectoryMsg as `Segment`s (cell.planner.pick_place): its `segments`
+    slices when it has them, else one motion; velocities from the message or, if it carries
+    none, from the samples."""
+    from ..planner.pick_place import Segment
+    if getattr(msg, "mode", "motion") != "motion":
+        raise XArmError(ErrorCode.BAD_TRAJECTORY, f"mode {msg.mode!r}: the real arm only runs motion")
+    if not getattr(msg, "ok", True):
+        raise XArmError(ErrorCode.BAD_TRAJECTORY, f"not planned: {msg.failure}")
+    whole = None
+    if len(getattr(msg, "qd", []) or []) != len(msg.t) or len(getattr(msg, "qdd", []) or []) != len(msg.t):
+        whole = trajectory_from_samples(msg.t, msg.q, limits)
+    segs = getattr(msg, "segments", None) or [["motion", 0, len(msg.t) - 1, ""]]
+    t, q = np.asarray(msg.t, float), np.asarray(msg.q, float)
+    qd = whole.qd if whole is not None else np.asarray(msg.qd, float)
+    qdd = whole.qdd if whole is not None else np.asarray(msg.qdd, float)
+    out = []
+    for name, a, b, grip in segs:
+        tr = Trajectory(t[a:b + 1] - t[a], q[a:b + 1], qd[a:b + 1], qdd[a:b + 1]) if a >= 0 else None
+        out.append(Segment(name, tr, grip or None))
+    return out
+
+
+def play(arm, segments, stop=None) -> None:
+    """Segments in order on a real (non-transactional) arm; the first failure raises (nothing
+    to undo: the arm stopped where it was). `stop` (an Event) e-stops the arm when set."""
+    done = threading.Event()
+
+    def watch():
+        while not done.wait(0.005):
+            if stop.is_set():
+                arm.estop()
+                return
+    if stop is not None:
+        if stop.is_set():
+            raise XArmError(ErrorCode.ESTOP, "e-stopped before the motion started")
+        threading.Thread(target=watch, daemon=True, name="xarm-estop").start()
+    try:
+        for seg in segments:
+            try:
+                if seg.trajectory is not None:
+                    arm.execute(seg.trajectory)
+                if seg.gripper == "close":
+                    arm.gripper_close()
+                    if not arm.state().holding:
+                        raise XArmError(ErrorCode.GRASP_FAILED, "the gripper closed on nothing")
+                elif seg.gripper == "open":
+                    arm.gripper_open()
+            except DriverError as e:
+                detail = f"{seg.name}: {e.detail or e}"
+                if isinstance(e, XArmError):
+                    raise XArmError(e.code, detail, e.controller_error, e.controller_warn, e.needs_operator) from None
+                raise XArmError(e.code, detail) from None
+    finally:
+        done.set()
+
+
 _sdk_api = None
 
 
@@ -192,14 +251,20 @@ class XArmDriver(Arm):
         self._abort = threading.Event()       # stop() / estop() from another thread
         self._lock = threading.RLock()        # one command sequence at a time
         self.last_stats: dict = {}
+        self.on_step = None                   # callable(XArmState), ~20 Hz while moving (from the report)
 
     @classmethod
-    def from_config(cls, cfg, **kw) -> "XArmDriver":
-        """From a CellConfig: arm.ip, arm.speed, arm.collision_sensitivity, arm.reduced_mode, fence."""
+    def from_config(cls, cfg, ip: str | None = None, **kw) -> "XArmDriver":
+        """From a CellConfig: arm.ip (unless `ip` is given), arm.speed, arm.collision_sensitivity,
+        arm.reduced_mode, fence; keyword arguments override."""
         a = cfg.arm
-        kw.setdefault("speed", a.speed)
-        return cls(a.ip, collision_sensitivity=a.collision_sensitivity, reduced_mode=a.reduced_mode,
-                   fence=cfg.fence, **kw)
+        ip = ip or a.ip
+        if not ip:
+            raise ValueError("no xArm address: give ip= or set arm.ip in the config")
+        for k, v in (("speed", a.speed), ("collision_sensitivity", a.collision_sensitivity),
+                     ("reduced_mode", a.reduced_mode), ("fence", cfg.fence)):
+            kw.setdefault(k, v)
+        return cls(ip, **kw)
 
     # -- connection ---------------------------------------------------------------------------
     def connect(self) -> None:
@@ -211,7 +276,7 @@ class XArmDriver(Arm):
 
     def _open_with_retries(self):
         deadline = time.monotonic() + self.connect_timeout
-        wait, last = self.backoff, None
+        wait, last, attempt = self.backoff, None, 0
         for attempt in range(1, self.retries + 1):
             left = deadline - time.monotonic()
             if left <= 0.2:
@@ -241,7 +306,7 @@ class XArmDriver(Arm):
                 with contextlib.redirect_stdout(io.StringIO()):
                     api.connect()
                     t_end = time.monotonic() + 1.0        # the first report (joints, state, codes)
-                    while api.connected and not api._arm._first_report_over and time.monotonic() < t_end:
+                    while api.connected and not getattr(api._arm, "_first_report_over", True) and time.monotonic() < t_end:
                         time.sleep(0.01)
             except Exception as e:                        # the SDK raises bare Exceptions
                 box["error"] = e
@@ -357,7 +422,7 @@ class XArmDriver(Arm):
         """Classify a failed call or an alarm into one XArmError (and latch it)."""
         at = f" at t={t:.2f} s of the trajectory" if t is not None else ""
         api = self.api
-        lost = api is None or not api.connected or code in (-1, 8)
+        lost = api is None or not api.connected or code in (-1, 8) or (code == 3 and self._peer_closed())
         if lost:
             e = XArmError(ErrorCode.NOT_CONNECTED, f"{what}{at}: the connection to the xArm controller at "
                           f"{self.ip} was lost; the arm holds its last target; clear_error() reconnects "
@@ -378,8 +443,19 @@ class XArmDriver(Arm):
                 e = XArmError(ErrorCode.ESTOP, f"{what}{at}: {API_CODES.get(code, f'SDK code {code}')} "
                               f"(state {api.state}, mode {api.mode}); stopped")
         self.error, self.error_detail = e.code, e.detail
-        self._last_failure = e
         return e
+
+    def _peer_closed(self) -> bool:
+        """The controller closed the command socket (the SDK notices only ~0.6 s later)."""
+        try:
+            sock = self.api._arm._stream.com
+            if not select.select([sock], [], [], 0)[0]:
+                return False                          # nothing to read: open (and silent)
+            return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+        except (BlockingIOError, InterruptedError, socket.timeout, AttributeError):
+            return False
+        except (OSError, ValueError):                 # reset, or already closed by the SDK
+            return True
 
     def close(self) -> None:
         self._abort.set()
@@ -440,34 +516,23 @@ class XArmDriver(Arm):
                 self._stream_online(trajectory)
             self._settle(trajectory)
 
-    def execute_msg(self, msg, on_state=None, stop=None, state_rate: float = 20.0) -> None:
-        """A TrajectoryMsg (t, q at msg.rate) through execute(): `on_state(q, qd, gripper)` is
-        called at `state_rate` Hz from the report (no extra controller traffic) while it runs,
-        and setting the `stop` Event e-stops the arm within one sample period."""
-        if getattr(msg, "mode", "motion") != "motion":
-            raise XArmError(ErrorCode.BAD_TRAJECTORY, f"mode {msg.mode!r}: the real arm only runs motion")
-        traj = trajectory_from_samples(msg.t, msg.q, self.limits)
-        done = threading.Event()
+    def execute_msg(self, msg, stop=None) -> None:
+        """A TrajectoryMsg: its segments (motion and gripper phases) in order, through execute()
+        and the gripper calls; setting the `stop` Event e-stops the arm within one sample."""
+        play(self, segments_of(msg, self.limits), stop)
 
-        def watch():
-            while not done.wait(1.0 / state_rate):
-                if stop is not None and stop.is_set():
-                    self.estop()
-                    return
-                api = self.api
-                if on_state is not None and api is not None:
-                    with contextlib.suppress(Exception):
-                        on_state(np.asarray(api.angles, float), np.asarray(api.realtime_joint_speeds, float),
-                                 gripper_width(self.grip_counts))
-        th = threading.Thread(target=watch, daemon=True, name="xarm-state")
-        th.start()
-        try:
-            if stop is not None and stop.is_set():
-                raise XArmError(ErrorCode.ESTOP, "e-stopped before the trajectory started")
-            self.execute(traj)
-        finally:
-            done.set()
-            th.join(1.0)
+    def _report_state(self) -> XArmState:
+        """The state from the last report (no controller traffic): for on_step."""
+        api = self.api
+        return XArmState(np.asarray(api.angles, float), np.asarray(api.realtime_joint_speeds, float),
+                         gripper_width(self.grip_counts), self.holding, int(self.error), int(self.warning),
+                         time.monotonic(), int(api.error_code), int(api.warn_code), int(api.state), int(api.mode),
+                         self.grip_counts)
+
+    def _step_hook(self, k):
+        if self.on_step is not None and k % 5 == 0:
+            with contextlib.suppress(Exception):
+                self.on_step(self._report_state())
 
     def _wait_until(self, target: float):
         while True:
@@ -491,9 +556,9 @@ class XArmDriver(Arm):
             self._alarm.clear()
 
     def _stopped(self, t):
-        e = XArmError(self.error if self.error != ErrorCode.OK else ErrorCode.ESTOP,
-                      f"stopped at t={t:.2f} s of the trajectory by stop()/estop()")
-        return e
+        at = f" at t={t:.2f} s of the trajectory" if t is not None else ""
+        return XArmError(self.error if self.error != ErrorCode.OK else ErrorCode.ESTOP,
+                         f"stopped{at} by stop()/estop()")
 
     def _stream_servo(self, traj: Trajectory):
         api = self.api
@@ -521,6 +586,7 @@ class XArmDriver(Arm):
                 raise self._failure("set_servo_angle_j", code, float(traj.t[k]))
             if k % TRACK_EVERY == TRACK_EVERY - 1:
                 self._track(traj, k)
+            self._step_hook(k)
         self.last_stats = dict(mode="servo", samples=n, period=period, start=start, duration=self.clock() - start,
                                late_max=late_max, slips=slips, rtt_max=rtt_max, min_interval=gap_min)
 
@@ -542,6 +608,7 @@ class XArmDriver(Arm):
             if code != 0:
                 self._halt(code)
                 raise self._failure("set_servo_angle", code, float(traj.t[k]))
+            self._step_hook(0)
         self.last_stats = dict(mode="online", samples=len(idx), vmax=vmax, amax=amax, start=t0,
                                duration=self.clock() - t0)
 
@@ -607,8 +674,8 @@ class XArmDriver(Arm):
         Nothing is resumed: plan again from state().joints."""
         with self._lock:
             self._abort.clear()
-            if self.api is None or not self.api.connected:
-                self._open_with_retries()
+            if self.api is None or not self.api.connected or self.error == ErrorCode.NOT_CONNECTED:
+                self._open_with_retries()           # a fresh session after a lost or stalled one
             err, warn = self._codes(fresh=True)
             if err and errors_xarm.error(err).needs_operator and not operator:
                 c = errors_xarm.error(err)
@@ -659,7 +726,7 @@ class XArmDriver(Arm):
         last, still, pos = None, 0, None
         while time.monotonic() < t_end:
             time.sleep(0.05)
-            self._check_alarm(0, 0.0)
+            self._check_alarm(0, None)
             code, p = api.get_gripper_position()
             if code != 0 or p is None:
                 if not api.connected:

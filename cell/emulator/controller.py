@@ -493,8 +493,6 @@ class EmulatedController:
         a = self.arm
         g.update(target=target, active=True, steps=0, still=0, last=None, status=1,
                  closing=width < self._gap() - 1e-4)
-        if not g["closing"]:
-            a._detach()
         a._command_fingers(float(np.clip((FINGER_OPEN_GAP - width) / 2, FINGER_OPEN, FINGER_CLOSED)))
         self._event(f"gripper -> {target}")
 
@@ -517,6 +515,8 @@ class EmulatedController:
                 if block is not None and a.held is None:
                     a._attach(block)
                     reached = False
+            elif a.held is not None:                  # opened (as TwinArm: open, then let go)
+                a._detach()
             g["status"] = 0 if reached else 2
             self._event(f"gripper at {self.gripper_pos()} ({'reached' if reached else 'stopped on an object'})")
 
@@ -583,4 +583,7 @@ class EmulatedController:
             return self.arm._arm()
 
     def close(self):
-        self.arm.close()
+        with self.lock:
+            self.otg = self.otg_in = self.otg_out = None     # Ruckig objects: freed before exit
+            self.otg_active = False
+            self.arm.close()

@@ -65,7 +65,7 @@ def _metrics(traj, start, end, actual):
 def measure(out: str | None = None, host: str | None = None) -> dict:
     from ..drivers.xarm import XArmDriver
     from ..planner.robot import home_q
-    from .testing import free_loopback
+    from .server import free_loopback
     host = host or free_loopback()
     home = home_q()
     trajs = _trajectories(home)

@@ -14,12 +14,29 @@ given for other clients, but the SDK will not find them.
 """
 from __future__ import annotations
 
+import random
 import socket
 import threading
 import time
 
 from . import protocol as P
 from .controller import EmulatedController
+
+
+def free_loopback(port: int = P.CONTROL_PORT) -> str:
+    """A random 127.x.y.z address with nothing listening on `port` (so parallel runs do not meet);
+    OSError when none is found (binding ports below 1024 needs root)."""
+    rng = random.Random()
+    for _ in range(50):
+        host = f"127.{rng.randint(100, 250)}.{rng.randint(0, 255)}.{rng.randint(2, 254)}"
+        with socket.socket() as s:
+            try:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                s.bind((host, port))
+                return host
+            except OSError:
+                continue
+    raise OSError(f"no free loopback address with port {port} (binding ports below 1024 needs root)")
 
 
 class XArmEmulator:

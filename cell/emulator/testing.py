@@ -1,27 +1,15 @@
 """Test helpers for the emulator (pytest fixtures are imported by tests/emulator/conftest.py and
 tests/drivers/test_xarm*.py): each emulator listens on its own random loopback address, since the
 SDK hard-codes ports 502 and 30001-30003."""
-import random
-import socket
-
 import pytest
 
 
 def free_loopback() -> str:
-    """A 127.x.y.z address with nothing on port 502 (random, so parallel runs do not meet)."""
-    rng = random.Random()
-    for _ in range(50):
-        host = f"127.{rng.randint(100, 250)}.{rng.randint(0, 255)}.{rng.randint(2, 254)}"
-        s = socket.socket()
-        try:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            s.bind((host, 502))
-            return host
-        except OSError:
-            continue
-        finally:
-            s.close()
-    pytest.skip("no free loopback address with port 502 (binding 502 needs root)")
+    from .server import free_loopback as find
+    try:
+        return find()
+    except OSError as e:
+        pytest.skip(str(e))
 
 
 @pytest.fixture

@@ -75,13 +75,20 @@ HAND_LINKS = ("left_finger", "right_finger")     # may touch the held block
 class CollisionChecker:
     """`valid(q)`: the arm at q (and the held block, if any) is collision-free."""
 
-    def __init__(self, robot: Robot, robot_margin: float = 0.0, held_tol: float = 0.004):
+    def __init__(self, robot: Robot, robot_margin: float = 0.0, held_tol: float = 0.004,
+                 held_clearance: float = 0.002, rest_radius: float = 0.015):
         self.robot = robot
         self.w = robot.world
         self.p = robot.p
         self.body = robot.body
         self.robot_margin = robot_margin      # arm vs anything: any penetration is a collision
-        self.held_tol = held_tol              # held block vs obstacles: resting contact allowed
+        # held block vs obstacles: where it rests (pick and place, within rest_radius) it may
+        # sink held_tol into its support (designer targets are binned); anywhere else it must
+        # keep held_clearance: in the twin a welded block that grazes a cliff edge stops the arm
+        self.held_tol = held_tol
+        self.held_clearance = held_clearance
+        self.rest_radius = rest_radius
+        self._rest_at: list = []
         self.held: int | None = None          # block index
         self._held_pq = None                  # block pose in the flange frame
         self._off_pairs: list = []
@@ -112,10 +119,14 @@ class CollisionChecker:
         self.p.resetBasePositionAndOrientation(self.w.blocks[i], pos, quat)
 
     # -- the held block --------------------------------------------------------------------
-    def attach(self, i: int, T_flange_block: np.ndarray):
-        """Carry block i at a fixed pose in the flange frame."""
+    def attach(self, i: int, T_flange_block: np.ndarray, rest_at=None):
+        """Carry block i at a fixed pose in the flange frame. `rest_at`: positions where it may
+        rest on things (default: where it lies now, the pick)."""
         self.detach()
         body = self.w.blocks[i]
+        if rest_at is None:
+            rest_at = [self.p.getBasePositionAndOrientation(body)[0]]
+        self._rest_at = [np.asarray(x, float) for x in rest_at]
         self.held = i
         self._held_pq = pos_quat(T_flange_block)
         self.p.setCollisionFilterGroupMask(body, -1, HELD, ENV | ROBOT)
@@ -151,13 +162,15 @@ class CollisionChecker:
             fpos, fquat = p.getLinkState(body, self.robot.flange, computeForwardKinematics=True)[4:6]
             bpos, bquat = p.multiplyTransforms(fpos, fquat, *self._held_pq)
             p.resetBasePositionAndOrientation(held, bpos, bquat)
+            resting = any(np.linalg.norm(np.subtract(bpos, r)) < self.rest_radius for r in self._rest_at)
+            limit = -self.held_tol if resting else self.held_clearance
         p.performCollisionDetection()
         for c in p.getContactPoints(bodyA=body):
             if c[8] < -self.robot_margin:
                 return f"link {c[3]} vs body {c[2]}"
         if held is not None:
             for c in p.getContactPoints(bodyA=held):
-                if c[2] != body and c[8] < -self.held_tol:
+                if c[2] != body and c[8] < limit:
                     return f"held block vs body {c[2]}"
         return self._self_collision()
 

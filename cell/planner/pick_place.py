@@ -196,7 +196,7 @@ class PickPlacePlanner:
         Each is (j, T_block, T_place, q_lift, q_place), or a _Fail when none works."""
         ck = self.checker
         ti = time.perf_counter()
-        ck.attach(ins.index, g.block_in_hand)
+        ck.attach(ins.index, g.block_in_hand, self._rest_at(ins, g))
         try:
             q_lift = self._ik("transfer", "lift", trans(z=LIFT) @ g.grasp, [g.q_grasp])
             self._free("transfer", q_lift)
@@ -218,13 +218,17 @@ class PickPlacePlanner:
         options.sort(key=lambda o: o[0])
         return [o[1:] for o in options] or [fail]
 
+    def _rest_at(self, ins: Instruction, g: Grasp) -> list:
+        """Where the held block may touch its support: at the pick and at the target."""
+        return [(g.grasp @ g.block_in_hand)[:3, 3], ins.pos]
+
     def _plan_grasp(self, scene: Scene, ins: Instruction, g: Grasp, q0, option, stats) -> PlanResult:
         ck, i = self.checker, ins.index
         j, T_block, T_place, q_lift, q_place = option
         placed = pos_quat(T_block)
         ti = time.perf_counter()
         # the rest of the configurations before any path: a dead end costs no planning
-        ck.attach(i, g.block_in_hand)
+        ck.attach(i, g.block_in_hand, self._rest_at(ins, g))
         q_pre = self._ik_up("transfer", "pre-place", T_place, PRE_PLACE, q_place)
         self._free("transfer", q_pre)
         ck.detach(*placed)
@@ -236,7 +240,7 @@ class PickPlacePlanner:
         ck.sync(scene)
         segs = [Segment("fetch", self._phase("fetch", [q0, g.q_pre, g.q_grasp], stats), None),
                 Segment("close", None, "close")]
-        ck.attach(i, g.block_in_hand)
+        ck.attach(i, g.block_in_hand, self._rest_at(ins, g))
         segs.append(Segment("transfer", self._phase("transfer", [g.q_grasp, q_lift, q_pre, q_place], stats), None))
         segs.append(Segment("release", None, "open"))
         ck.detach(*placed)

@@ -22,8 +22,9 @@ def add_args(p):
     p.add_argument("--png", help="render of the finished build (default out/build-SEED.png)")
     p.add_argument("--low-level", choices=["teleport", "motion"], default="motion",
                    help="carry instructions out by motion planning (default) or by teleport")
-    p.add_argument("--designer", choices=["policy", "scripted"], default="policy",
-                   help="the learned policy (default) or the scripted geometric baseline")
+    p.add_argument("--designer", choices=["auto", "policy", "scripted"], default="auto",
+                   help="auto (default): the learned policy once its measured headline success reaches the "
+                        "scripted baseline's, else the scripted geometric designer")
     p.add_argument("--search", type=int, default=16, metavar="K",
                    help="simulate K candidate instructions per step in the twin and keep the best "
                         "(default 16; 1 = the paper's open-loop designer)")
@@ -44,6 +45,32 @@ def default_policy(arg) -> str:
     return str(DEFAULT_POLICY if (DEFAULT_POLICY / "policy.json").exists() else DEFAULT_TELEPORT_POLICY)
 
 
+# headline success (7 blocks, gap 0.55-0.75 m, teleport) of the scripted designer, measured
+# by `cell bench search` (docs/search.md): the bar a learned policy must reach to be the default
+SCRIPTED_HEADLINE = 0.90
+
+
+def choose_designer(choice: str, policy: str) -> str:
+    if choice != "auto":
+        return choice
+    import sys
+    from ..designer.policy_file import read_card
+    try:
+        card = read_card(policy)
+    except UsageError:
+        print(f"designer: scripted (no usable policy at {policy})", file=sys.stderr)
+        return "scripted"
+    ev = card.get("evaluation", {}).get("headline", {}).get("success_rate")
+    if ev is None:
+        ev = card.get("evaluation", {}).get("during_training", {}).get("eval_hard_7", 0.0)
+    if ev >= SCRIPTED_HEADLINE:
+        return "policy"
+    print(f"designer: scripted baseline (policy {card.get('name', policy)} reaches {ev:.2f} on the headline "
+          f"distribution, the scripted designer {SCRIPTED_HEADLINE:.2f}; --designer policy to use it anyway)",
+          file=sys.stderr)
+    return "scripted"
+
+
 def run(args) -> int:
     if args.arm and not args.ip:
         raise UsageError("--arm xarm needs --ip ADDRESS")
@@ -58,14 +85,15 @@ def run(args) -> int:
     why = cannot_span(scene.lengths, scene.gap)
     if why:
         raise UsageError(f"materials cannot span the gap: {why} (nothing moved)")
+    designer = choose_designer(args.designer, default_policy(args.policy))
     from ..build import run_build
     local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
     result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,
                        low_level=args.low_level, out=args.out, gui=args.gui, seed=args.seed,
-                       yes=args.yes, speed=args.speed, designer=args.designer,
+                       yes=args.yes, speed=args.speed, designer=designer,
                        serve_local=local, bus=bus_from_args(args),
                        scan="ground_truth" if args.ground_truth else "perception",
-                       search=1 if args.designer == "scripted" else args.search, budget=args.budget)
+                       search=1 if designer == "scripted" else args.search, budget=args.budget)
     if result.report.fault:
         from ..errors import Fault
         if result.recording:

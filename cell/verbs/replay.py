@@ -44,7 +44,7 @@ def run(args) -> int:
     out = dict(s, timeline=[{"t": t, "kind": k, "text": x} for t, k, x in events])
     if args.twin:
         res = replay_in_twin(rec)
-        print(f"twin: {res['commands']} arm commands, {res['steps']} physics steps, "
+        print(f"twin: {res['commands']} recorded arm commands replayed, "
               f"max block divergence {res['max_divergence_cm']:.2f} cm from the last recorded scene")
         out["twin"] = res
     if args.json:

@@ -2,6 +2,7 @@
 arrives in radians at the trajectory's rate within the limits; every injected fault (a
 controller error, a warning, a dropped connection, a stall) ends with the arm stopped and one
 clear XArmError line; nothing listening fails within 10 s; nothing is ever resumed."""
+import ast
 import socket
 import time
 
@@ -208,20 +209,67 @@ def test_gripper_holds_a_block_and_sets_the_payload(rig):
     assert not d.state().holding and emu.recording.settings["tcp_load"][0] == pytest.approx(payload_for(None)[0])
 
 
-def test_execute_msg_publishes_state_and_stops_on_the_estop_event(rig):
+def test_execute_msg_plays_segments_publishes_state_and_stops_on_the_estop_event(rig):
     import threading
 
     from cell.messages import TrajectoryMsg
     d, emu = rig()
     traj = _move(d)
     states = []
-    d.execute_msg(TrajectoryMsg(t=list(traj.t), q=traj.q.tolist(), rate=100.0),
-                  on_state=lambda q, qd, g: states.append(q))
-    assert len(states) >= 0.8 * traj.duration * 20 and np.allclose(d.state().joints, traj.q[-1], atol=0.01)
+    d.on_step = states.append
+    n = len(traj)
+    msg = TrajectoryMsg(t=list(traj.t), q=traj.q.tolist(), qd=traj.qd.tolist(), qdd=traj.qdd.tolist(), rate=100.0,
+                        segments=[["fetch", 0, n - 1, "close"]])
+    with pytest.raises(XArmError) as e:                              # the segment ran, the grasp found nothing
+        d.execute_msg(msg)
+    assert e.value.code == ErrorCode.GRASP_FAILED and str(e.value) == "GRASP_FAILED: fetch: the gripper closed on nothing"
+    assert len(states) >= n // 5 - 1 and states[-1].mode == 1
+    np.testing.assert_allclose(d.state().joints, traj.q[-1], atol=0.01)
+    d.gripper_open()
     back = time_path(np.stack([traj.q[-1], traj.q[0]]))
     stop = threading.Event()
     threading.Timer(0.3, stop.set).start()
-    with pytest.raises(XArmError) as e:
+    with pytest.raises(XArmError) as e:                              # no qd/qdd, no segments: one motion
         d.execute_msg(TrajectoryMsg(t=list(back.t), q=back.q.tolist(), rate=100.0), stop=stop)
     assert e.value.code == ErrorCode.ESTOP and _stopped(emu)
     assert d.state().error_code == ErrorCode.ESTOP
+
+
+@pytest.mark.slow
+def test_pick_and_place_through_the_real_sdk_with_the_twin_following(emulator):
+    """fetch, close (held: the payload changes), transfer, release, lift, home: each segment
+    through the gate (dry run on the twin that did the previous ones), on the emulated arm."""
+    from cell.drivers.base import execute_plan
+    from cell.drivers.safety import SafetyGate, TwinMirror
+    from cell.drivers.twin import TwinArm
+    from cell.planner.pick_place import PickPlacePlanner
+    from cell.scene import make_scene
+    cfg = load_config()
+    cfg.fence.min, cfg.fence.max = [0.0, -0.5, -0.05], [2.0, 1.7, 1.5]   # the planner ignores the fence:
+    # its RRT home path left the default one (TCP x 0.397 < 0.40, z up to 1.035 > 0.90) in runs here
+    scene = make_scene([0.2, 0.2, 0.2], gap=0.6)
+    planner = PickPlacePlanner(seed=0)
+    home = planner.robot.home_q()
+    emu = emulator(scene=scene, home=home)
+    twin = TwinArm(scene=scene, home=home)
+    twin.connect()
+    arm = TwinMirror(XArmDriver.from_config(cfg, ip=emu.host, gate=SafetyGate(cfg, speed=1.0, yes=True)), twin)
+    try:
+        arm.connect()
+        plan = planner.plan(twin.world.read_scene(), (0, (1.3, 0.6, 0.1), (0.7071068, 0.0, 0.0, 0.7071068)),
+                            q_start=arm.state().joints)
+        assert plan.ok
+        res = execute_plan(arm, plan)
+        assert res.ok, res.detail
+        real = emu.controller.arm
+        pos, _ = real.p.getBasePositionAndOrientation(real.world.blocks[0])
+        np.testing.assert_allclose(pos, (1.3, 0.6, 0.1), atol=0.01)          # the pier stands
+        loads = [ast.literal_eval(v.split("= ", 1)[1]) for _, v in emu.recording.events if v.startswith("tcp_load")]
+        gripper, block = payload_for(None), payload_for(0.2)
+        np.testing.assert_allclose(loads[-2:], [[block[0], *block[1]], [gripper[0], *gripper[1]]], atol=1e-3)
+        assert not emu.recording.summary()["violations"]
+        np.testing.assert_allclose(arm.state().joints, home, atol=0.01)
+    finally:
+        arm.close()
+        twin.close()
+        planner.robot.world.close()

@@ -1,0 +1,73 @@
+"""The planner as a bus component sees it: a Scene and a Placement in, a TrajectoryMsg out
+(every segment's samples concatenated, with the slices and gripper actions named), and
+back from a TrajectoryMsg to the segments a driver plays."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..messages import TrajectoryMsg
+from .pick_place import PickPlacePlanner, PlanResult, Segment
+from .timing import Trajectory
+
+
+def plan_to_msg(plan: PlanResult, step: int, planning_s: float) -> TrajectoryMsg:
+    if not plan.ok:
+        return TrajectoryMsg(t=[], q=[], rate=0.0, step=step, ok=False, planning_s=planning_s,
+                             failure=f"{plan.phase}: {plan.failure.name if plan.failure else '?'} {plan.detail}".strip())
+    t, q, qd, qdd, segs = [], [], [], [], []
+    offset = 0.0
+    for s in plan.segments:
+        if s.trajectory is None:
+            segs.append([s.name, -1, -1, s.gripper or ""])
+            continue
+        tr = s.trajectory
+        first = len(t)
+        t += list(map(float, tr.t + offset))
+        q += tr.q.tolist()
+        qd += tr.qd.tolist()
+        qdd += tr.qdd.tolist()
+        offset = t[-1]
+        segs.append([s.name, first, len(t) - 1, s.gripper or ""])
+    rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    return TrajectoryMsg(t=t, q=q, qd=qd, qdd=qdd, rate=rate, step=step, segments=segs, planning_s=planning_s)
+
+
+def msg_to_segments(msg: TrajectoryMsg) -> list:
+    t, q = np.asarray(msg.t, float), np.asarray(msg.q, float)
+    qd, qdd = np.asarray(msg.qd, float), np.asarray(msg.qdd, float)
+    out = []
+    for name, a, b, grip in msg.segments:
+        tr = None
+        if a >= 0:
+            tr = Trajectory(t[a:b + 1] - t[a], q[a:b + 1], qd[a:b + 1], qdd[a:b + 1])
+        out.append(Segment(name, tr, grip or None))
+    return out
+
+
+class ExecutablePlan:
+    """What drivers.base.execute_plan plays, rebuilt from a message."""
+
+    def __init__(self, msg: TrajectoryMsg):
+        self.ok = msg.ok
+        self.failure = msg.failure
+        self.phase = None
+        self.segments = msg_to_segments(msg)
+
+
+class MotionPlanner:
+    """PickPlacePlanner on its own planning world; the arm is assumed at its last planned
+    end (home) between instructions."""
+
+    # off-centre grasps widen the reach to decks on the cliff tops (cell bench plan: success
+    # 0.555 -> 0.685 with them, planning p95 still < 0.5 s)
+    GRASP_OFFSETS = (0.0, 0.04, -0.04, 0.07, -0.07)
+
+    def __init__(self, seed: int = 0):
+        self.planner = PickPlacePlanner(seed=seed, grasp_offsets=self.GRASP_OFFSETS)
+
+    def plan(self, scene, placement, step: int) -> TrajectoryMsg:
+        t0 = time.perf_counter()
+        result = self.planner.plan(scene, placement, q_start=scene.joints)
+        return plan_to_msg(result, step, time.perf_counter() - t0)
