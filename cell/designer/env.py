@@ -14,10 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..scene import CLIFF_X, MAX_BLOCKS, SLOTS, SLOT_Z, Scene
-from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World
+from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World, p as _pb
 from ..tasks import TaskConfig, sample_task
 from .observation import in_reach, observe_arrays
 
+WORLD_FRAME = _pb.WORLD_FRAME
 N_BINS = 64
 HORIZON = 30
 REWARD = 0.1
@@ -69,9 +70,20 @@ class DesignEnv:
     """One episode at a time; `reset(state=None)` draws from rho_0 or restores a state."""
 
     def __init__(self, cfg: TaskConfig | None = None, profile: Profile = FAST, seed: int = 0,
-                 max_blocks: int = MAX_BLOCKS, world: World | None = None):
+                 max_blocks: int = MAX_BLOCKS, world: World | None = None, low_level: str = "teleport",
+                 release_sigma: float = 0.0):
         self.cfg = cfg or TaskConfig()
         self.rng = np.random.default_rng(seed)
+        # "motion": every instruction must plan as an xArm7 pick-and-place first (a failed plan is
+        # a no-op); the planned path is then collapsed to its end, as the reference trains.
+        # "mixed": motion with probability `motion_prob` (the current success rate), else teleport.
+        self.low_level = low_level
+        self.motion_prob = {}                  # N -> probability of the motion low level ("mixed")
+        self.release_sigma = release_sigma
+        self.planner = None
+        if low_level in ("motion", "mixed"):
+            from ..planner.service import MotionPlanner
+            self.planner = MotionPlanner(seed=seed).planner
         self.max_blocks = max_blocks
         self.world = world or World(profile=profile, seed=int(self.rng.integers(2 ** 31)))
         self.t = 0
@@ -97,11 +109,23 @@ class DesignEnv:
         pl = decode(action)
         if pl is not None and pl.index >= self.n:      # an absent slot: nothing to move
             pl = None
-        substeps, oor = 0, False
+        substeps, oor, plan_failed = 0, False, None
+        if pl is not None and self.planner is not None and (self.low_level == "motion" or
+                                                            self.rng.random() < self.motion_prob.get(self.n, 0.0)):
+            plan = self.planner.plan(self.world.read_scene(), pl)
+            if not plan.ok:                      # the reference's failed primitive: nothing moves
+                plan_failed = f"{plan.phase}:{plan.failure.name if plan.failure else '?'}"
+                pl = None
+            elif plan.placed is not None:        # the same box as the target, maybe a symmetric pose
+                pl = _Placed(pl.index, tuple(plan.placed[0]), tuple(plan.placed[1]))
         if pl is not None:
             w = self.world
             if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
                 w.teleport(pl.index, pl.pos, pl.quat)
+                if self.release_sigma > 0:       # FACTS §7: a random push at the release
+                    f = self.rng.normal(0.0, self.release_sigma, 3)
+                    w.p.applyExternalForce(w.blocks[pl.index], -1, list(f), list(pl.pos), WORLD_FRAME)
+                    w.step(1)
             else:  # out of reach: the block goes back to its own slot
                 sx, sy = SLOTS[pl.index]
                 w.teleport(pl.index, (sx, sy, SLOT_Z), (0, 0, 0, 1))
@@ -111,7 +135,7 @@ class DesignEnv:
         success = bool(counts.all())
         self.t += 1
         truncated = self.t >= HORIZON
-        info = dict(success=success, substeps=substeps, moved=pl is not None, out_of_reach=oor,
+        info = dict(success=success, substeps=substeps, moved=pl is not None, out_of_reach=oor, plan_failed=plan_failed,
                     skyline=pad_skyline(heights), n=self.n, restarted=self.restarted)
         return self.observe(), REWARD * success, truncated, info
 
@@ -137,6 +161,13 @@ class DesignEnv:
 
     def scene(self) -> Scene:
         return self.world.read_scene()
+
+
+@dataclass(frozen=True)
+class _Placed:
+    index: int
+    pos: tuple
+    quat: tuple
 
 
 def pad_skyline(heights) -> np.ndarray:

@@ -60,6 +60,8 @@ class TrainConfig:
     curriculum: bool = True
     hard_only: bool = False              # every task from the hard gap range of its N (ablations)
     profile: str = "fast"
+    low_level: str = "teleport"          # teleport | motion | mixed (motion with p = success rate)
+    release_sigma: float = 0.0           # N; the reference fine-tunes with 10
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
     checkpoint_every_s: float = 300.0
@@ -115,9 +117,10 @@ class Trainer:
         if backend == "ray":
             from .vec_env import RayVecEnv
             self.venv = RayVecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile,
-                                  cfg.seed, address)
+                                  cfg.seed, address, cfg.low_level, cfg.release_sigma)
         else:
-            self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed)
+            self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed,
+                               cfg.low_level, cfg.release_sigma)
 
     def _task_cfg(self) -> TaskConfig:
         scenes = tuple(self.recorded_tasks) if self.recorded else ()
@@ -187,6 +190,8 @@ class Trainer:
                    n=np.zeros((S, E), np.int16), restarted=np.zeros((S, E), bool))
         states = [[None] * E for _ in range(S)]
         self.venv.set_hard_ratio(self.hard_ratio)
+        if cfg.low_level == "mixed":    # FACTS §7: motion with probability = current success for that N
+            self.venv.set_motion_prob({n: float(np.mean(d)) if d else 0.0 for n, d in self.recent.items()})
         episodes = collections.defaultdict(list)
         restarts = 0
         for t in range(S):

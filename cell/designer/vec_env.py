@@ -22,9 +22,10 @@ def env_seeds(seed: int, idx) -> list:
 class EnvGroup:
     """Several envs in one process; every method takes/returns one entry per env."""
 
-    def __init__(self, cfg, profile_name, seeds):
+    def __init__(self, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0):
         from .env import DesignEnv
-        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s) for s in seeds]
+        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, low_level=low_level, release_sigma=release_sigma)
+                     for s in seeds]
 
     def step(self, actions):
         out = []
@@ -39,6 +40,11 @@ class EnvGroup:
     def hard_ratio(self, ratio):
         for env in self.envs:
             env.cfg.hard_ratio = dict(ratio)
+        return True
+
+    def motion_prob(self, by_n):
+        for env in self.envs:
+            env.motion_prob = dict(by_n)
         return True
 
     def cfg(self, cfg):
@@ -60,8 +66,8 @@ class EnvGroup:
         return [True] * len(self.envs)
 
 
-def _worker(conn, cfg, profile_name, seeds):
-    group = EnvGroup(cfg, profile_name, seeds)
+def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0):
+    group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma)
     while True:
         cmd, arg = conn.recv()
         if cmd == "close":
@@ -98,6 +104,9 @@ class _Runner:
     def set_hard_ratio(self, ratio: dict):
         self._call_all("hard_ratio", [ratio] * len(self.split))
 
+    def set_motion_prob(self, by_n: dict):
+        self._call_all("motion_prob", [by_n] * len(self.split))
+
     def set_cfg(self, cfg: TaskConfig):
         self._call_all("cfg", [cfg] * len(self.split))
 
@@ -125,14 +134,14 @@ class VecEnv(_Runner):
     """Worker processes (forkserver), each holding a group of envs."""
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
-                 profile: str = "fast", seed: int = 0):
+                 profile: str = "fast", seed: int = 0, low_level: str = "teleport", release_sigma: float = 0.0):
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         self.conns, self.procs = [], []
         for idx in self.split:
             a, b = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(b, cfg or TaskConfig(), profile, env_seeds(seed, idx)),
-                               daemon=True)
+            proc = ctx.Process(target=_worker, args=(b, cfg or TaskConfig(), profile, env_seeds(seed, idx),
+                                                     low_level, release_sigma), daemon=True)
             proc.start()
             self.conns.append(a)
             self.procs.append(proc)
@@ -160,7 +169,8 @@ class RayVecEnv(_Runner):
     """The same runner with each env group a Ray actor (an existing cluster via `address`)."""
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
-                 profile: str = "fast", seed: int = 0, address: str | None = None):
+                 profile: str = "fast", seed: int = 0, address: str | None = None, low_level: str = "teleport",
+                 release_sigma: float = 0.0):
         import ray
         if not ray.is_initialized():
             if address:
@@ -170,7 +180,8 @@ class RayVecEnv(_Runner):
         self._ray = ray
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         actor = ray.remote(num_cpus=0)(EnvGroup)     # physics-bound groups share the node's CPUs
-        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx)) for idx in self.split]
+        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx), low_level, release_sigma)
+                       for idx in self.split]
 
     def _call_all(self, cmd, args):
         return self._ray.get([getattr(a, cmd).remote(x) for a, x in zip(self.actors, args)])

@@ -545,8 +545,7 @@ class XArmDriver(Arm):
         api = self.api
         if self._abort.is_set():
             raise self._stopped(t)
-        if not api.connected:
-            self._halt()
+        if not api.connected or self._peer_closed():
             raise self._failure("streaming", -1, t)
         if self._alarm.is_set() or api.error_code or api.warn_code or getattr(api._arm.arm_cmd, "has_err_warn", False):
             err, warn = self._codes(fresh=True)

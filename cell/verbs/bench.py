@@ -9,6 +9,7 @@ BENCHES = {
     "bus": "Zenoh latency, recorder throughput and overhead",
     "perception": "twin renders through perception vs ground truth",
     "search": "design search vs baselines",
+    "builds": "whole builds in the twin through the real stack",
 }
 
 

@@ -48,8 +48,6 @@ def run(args) -> int:
         raise UsageError("--search must be >= 1 and --budget > 0")
     if args.episodes < 1:
         raise UsageError("--episodes: must be >= 1")
-    if args.low_level == "motion":
-        raise UsageError("--low-level motion: the motion generator's evaluation is not available in this version")
     model, card = load_policy(args.policy)
     recorded = ()
     if args.tasks_from:
@@ -57,7 +55,10 @@ def run(args) -> int:
         recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from).tasks)
         ns = [0]
     results, finals = [], []
-    with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed) as venv:
+    # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8)
+    sigma = 10.0 if args.low_level == "motion" else 0.0
+    with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
+                release_sigma=sigma) as venv:
         for k, n in enumerate(ns):
             cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))

@@ -41,6 +41,11 @@ def add_args(p):
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--address", help="Ray cluster address (with --backend ray)")
     p.add_argument("--init", help="start from this policy folder (fine-tuning)")
+    p.add_argument("--low-level", choices=["teleport", "motion", "mixed"], default="teleport",
+                   help="motion: every instruction must plan as an xArm7 pick-and-place (fine-tuning); "
+                        "mixed: motion with probability = the current success rate")
+    p.add_argument("--release-force", type=float, default=None,
+                   help="sigma of the random release force, N (default 10 with motion, else 0)")
     p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "
                    "and the states right before their failures")
     p.add_argument("--mix", type=float, default=0.5, help="share of recorded tasks at fresh resets")
@@ -71,7 +76,8 @@ def _config_from_args(args):
         raise UsageError(str(e)) from None
     if not 0 <= args.mix <= 1:
         raise UsageError(f"--mix: a probability in [0, 1], got {args.mix}")
-    return TrainConfig(hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
+    sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
+    return TrainConfig(low_level=args.low_level, release_sigma=sigma, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
@@ -137,7 +143,7 @@ def run(args) -> int:
             return
         c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3))
         save_policy(export, trainer.model, dict(
-            name=export.name, low_level="teleport",
+            name=export.name, low_level=cfg.low_level,
             recordings=trainer.recorded.files if trainer.recorded else [],
             init=args.init,
             training=dict(env_steps=trainer.env_steps, hours=round(trainer.train_seconds / 3600, 3),

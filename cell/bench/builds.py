@@ -1,0 +1,48 @@
+"""`cell bench builds`: whole builds in the twin through the real stack (bus, perception scan,
+designer, OMPL/Ruckig planner, twin execution, verification) on headline tasks; success rate
+with a 95 % interval, build time, moves and failed plans per build."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+
+def add_args(p):
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="evaluation seeds: EVAL_SEED_BASE + seed + k")
+    p.add_argument("--designer", choices=["scripted", "policy"], default="scripted")
+    p.add_argument("--policy", default=None)
+    p.add_argument("--search", type=int, default=1)
+    p.add_argument("--low-level", choices=["motion", "teleport"], default="motion")
+    p.add_argument("--ground-truth", action="store_true")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args) -> int:
+    from ..build import run_build
+    from ..designer.evaluate import EVAL_SEED_BASE, wilson
+    from ..paths import DEFAULT_TELEPORT_POLICY
+    from ..tasks import HEADLINE, TaskConfig, task_from_seed
+    cfg = TaskConfig(n_choices=(HEADLINE["n_blocks"],), gap_range=HEADLINE["gap_range"])
+    rows = []
+    for k in range(args.episodes):
+        scene = task_from_seed(EVAL_SEED_BASE + args.seed + k, cfg)
+        t0 = time.perf_counter()
+        r = run_build(scene, policy=args.policy or str(DEFAULT_TELEPORT_POLICY), low_level=args.low_level,
+                      designer=args.designer, display=None, record=False, seed=k, search=args.search,
+                      scan="ground_truth" if args.ground_truth else "perception")
+        rows.append(dict(task=k, verified=r.verified, seconds=time.perf_counter() - t0, moves=r.report.moves,
+                         failed_plans=r.report.plan_failures, fault=r.report.fault))
+        if not args.json:
+            print(f"task {k}: {'verified' if r.verified else 'not verified'} in {rows[-1]['seconds']:.1f} s, "
+                  f"{r.report.moves} moves, {r.report.plan_failures} failed plans", flush=True)
+    ok = sum(r["verified"] for r in rows)
+    secs = [r["seconds"] for r in rows]
+    out = dict(designer=args.designer, low_level=args.low_level, search=args.search, episodes=len(rows),
+               success_rate=ok / len(rows), ci95=list(wilson(ok, len(rows))),
+               build_s_median=float(np.median(secs)), build_s_p95=float(np.percentile(secs, 95)),
+               failed_plans_per_build=float(np.mean([r["failed_plans"] for r in rows])), builds=rows)
+    print(json.dumps(out))
+    return 0
