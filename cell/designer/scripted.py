@@ -67,13 +67,19 @@ def _fit(scene, lo, hi, piers, decks):
 
 
 def plan(scene: Scene) -> list:
-    """Placements in build order (piers, then decks from cliff 0), or [] if no layout fits."""
+    """Placements in build order (piers, then decks from cliff 0, then covers), or [] if no
+    layout fits. The gap a gripper needs between two decks on a pier is a hole in the deck:
+    a spare block laid across it closes it (the shortest spare first)."""
     lay = layout(scene)
     if lay is None:
         return []
     piers, decks, _ = lay
     out = [Placement(i, y, scene.blocks[i].length / 2, math.pi / 2) for i, y in piers]
     out += [Placement(i, y, DECK_Z + 0.001, 0.0) for i, y in decks]
+    used = {i for i, _ in piers} | {i for i, _ in decks}
+    spare = sorted((i for i in range(len(scene.blocks)) if i not in used), key=lambda i: scene.blocks[i].length)
+    for (_, joint), i in zip(piers, spare):
+        out.append(Placement(i, joint, DECK_Z + 2 * BLOCK_HALF_W + 0.001, 0.0))
     return out
 
 

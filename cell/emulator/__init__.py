@@ -7,6 +7,6 @@ and every streamed sample is checked and recorded. See docs/xarm.md.
 from .controller import EmulatedController
 from .faults import FaultSpec, parse_fault
 from .recording import Recording
-from .server import XArmEmulator
+from .server import SCENE_PORT, XArmEmulator, fetch_scene
 
-__all__ = ["EmulatedController", "FaultSpec", "Recording", "XArmEmulator", "parse_fault"]
+__all__ = ["EmulatedController", "FaultSpec", "Recording", "SCENE_PORT", "XArmEmulator", "fetch_scene", "parse_fault"]

@@ -303,7 +303,17 @@ class EmulatedController:
             return
         if self.last_servo_t is not None and 0 < t - self.last_servo_t < 0.1:
             self.servo_dt = t - self.last_servo_t
-            self.servo_vel = np.clip((q - ref) / self.servo_dt, -math.pi, math.pi)
+            # velocity feed-forward over >= 30 ms of samples: single receive intervals carry this
+            # process's scheduling jitter (bunched samples would kick the twin)
+            base_t, base_q = self.last_servo_t, ref
+            with self.recording.lock:
+                for ts, qs in reversed(self.recording.servo[:-1]):
+                    if t - ts > 0.1:
+                        break
+                    base_t, base_q = ts, qs
+                    if t - ts >= 0.03:
+                        break
+            self.servo_vel = np.clip((q - base_q) / max(t - base_t, 1e-3), -math.pi, math.pi)
         else:
             self.servo_dt, self.servo_vel = 0.01, np.zeros(7)
         self.servo_target, self.servo_t, self.last_servo_t = q, t, t
@@ -581,6 +591,10 @@ class EmulatedController:
     def joints(self):
         with self.lock:
             return self.arm._arm()
+
+    def block_poses(self) -> list:
+        with self.lock:
+            return [list(self.arm.p.getBasePositionAndOrientation(b)[0]) for b in self.arm.world.blocks]
 
     def close(self):
         with self.lock:

@@ -14,6 +14,7 @@ given for other clients, but the SDK will not find them.
 """
 from __future__ import annotations
 
+import json
 import random
 import socket
 import threading
@@ -21,6 +22,23 @@ import time
 
 from . import protocol as P
 from .controller import EmulatedController
+
+
+SCENE_PORT = 30100               # the emulator's scene port (not part of the xArm protocol)
+
+
+def fetch_scene(host: str, port: int = SCENE_PORT, timeout: float = 3.0):
+    """The emulated world as a Scene (`XArmEmulator`'s scene port): the ground truth of the
+    world the emulated arm acts in, as a perfect camera would report it."""
+    from ..scene import Scene
+    with socket.create_connection((host, port), timeout=timeout) as s:
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    return Scene.from_dict(json.loads(buf))
 
 
 def free_loopback(port: int = P.CONTROL_PORT) -> str:
@@ -43,8 +61,9 @@ class XArmEmulator:
     def __init__(self, host: str = "127.0.0.1", port: int = P.CONTROL_PORT,
                  report_ports=(P.REPORT_NORMAL_PORT, P.REPORT_RICH_PORT), controller: EmulatedController | None = None,
                  report_hz: float = 10.0, drop_after: float | None = None, stall_after: float | None = None,
-                 **controller_args):
+                 scene_port: int | None = SCENE_PORT, **controller_args):
         self.host, self.port = host, port
+        self.scene_port = scene_port
         self.report_ports = tuple(report_ports)
         self.controller = controller or EmulatedController(**controller_args)
         self.report_hz = report_hz
@@ -71,7 +90,10 @@ class XArmEmulator:
     # -- life cycle ----------------------------------------------------------------------------
     def start(self) -> "XArmEmulator":
         try:
-            for port, kind in [(self.port, "control")] + [(p, "report") for p in self.report_ports]:
+            ports = [(self.port, "control")] + [(p, "report") for p in self.report_ports]
+            if self.scene_port:
+                ports.append((self.scene_port, "scene"))
+            for port, kind in ports:
                 s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 s.bind((self.host, port))
@@ -150,7 +172,9 @@ class XArmEmulator:
             with self._clients_lock:
                 self._clients.append(conn)
             self.connections += 1
-            if kind == "control":
+            if kind == "scene":
+                self._spawn(self._serve_scene, conn)
+            elif kind == "control":
                 self._spawn(self._serve_control, conn)
             else:
                 size = P.RICH_SIZE if port == P.REPORT_RICH_PORT else P.NORMAL_SIZE
@@ -184,6 +208,23 @@ class XArmEmulator:
                     conn.sendall(packet)
         except OSError:
             return
+        finally:
+            try:
+                conn.close()
+            except OSError:
+                pass
+
+    def _serve_scene(self, conn: socket.socket):
+        """Not the xArm protocol: the emulated world as a Scene (JSON, one line), what a perfect
+        camera would see; the cell's stand-in for perception when its arm is this emulator."""
+        try:
+            c = self.controller
+            with c.lock:
+                scene = c.arm.world.read_scene(source="emulator")
+            conn.settimeout(2.0)
+            conn.sendall(json.dumps(scene.to_dict()).encode() + b"\n")
+        except OSError:
+            pass
         finally:
             try:
                 conn.close()

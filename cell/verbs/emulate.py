@@ -27,6 +27,8 @@ def add_args(p):
     p.add_argument("--report-port", type=int, action="append", metavar="PORT",
                    help="report port(s) (default 30001 normal and 30002 rich)")
     p.add_argument("--report-hz", type=float, default=10.0, help="report rate (default 10 Hz)")
+    p.add_argument("--scene-port", type=int, default=30100,
+                   help="serve the emulated world as a Scene here (the cell's stand-in for its camera; 0: off)")
     p.add_argument("--fault", action="append", default=[], metavar="CODE@T",
                    help="inject a controller error (C31@1.5, '!' = survives clean_error) or warning (W11@0.5) "
                         "T seconds after the first motion command; repeatable")
@@ -47,6 +49,8 @@ def _check(args):
     for port in ports:
         if not 0 < port < 65536 or port == args.port:
             raise UsageError(f"--report-port: 1..65535 and not the control port, got {port}")
+    if not 0 <= args.scene_port < 65536 or args.scene_port in ports + [args.port]:
+        raise UsageError(f"--scene-port: 0 (off) or a free port number, got {args.scene_port}")
     if not 0 < args.report_hz <= 1000:
         raise UsageError(f"--report-hz: within (0, 1000], got {args.report_hz}")
     if args.duration is not None and not args.duration > 0:
@@ -64,7 +68,8 @@ def run(args) -> int:
     from ..emulator.controller import VERSION
     try:
         emu = XArmEmulator(args.host, args.port, ports, report_hz=args.report_hz, drop_after=drop_after,
-                           stall_after=stall_after, scene=scene, faults=faults, strict=not args.lenient)
+                           stall_after=stall_after, scene_port=args.scene_port or None, scene=scene, faults=faults,
+                           strict=not args.lenient)
     except Exception as e:                       # the twin failed to build
         raise Fault(f"emulate: cannot build the twin: {e}") from None
     try:
@@ -78,7 +83,8 @@ def run(args) -> int:
     extra = [str(f) for f in faults] + ([f"drop@{drop_after:g}"] if drop_after is not None else []) + \
         ([f"stall@{stall_after:g}"] if stall_after is not None else [])
     print(f"emulate: xArm7 controller v{VERSION} on {args.host}:{args.port}{note}, reports on "
-          f"{', '.join(map(str, ports))}, backed by the twin ({len(scene.blocks)} blocks); "
+          f"{', '.join(map(str, ports))}, backed by the twin ({len(scene.blocks)} blocks)"
+          + (f", its scene on {args.scene_port}" if args.scene_port else "") + "; "
           f"faults: {', '.join(extra) or 'none'}; Ctrl-C to stop", file=sys.stderr, flush=True)
     try:
         stop.wait(args.duration) if args.duration else _wait(stop)
@@ -97,7 +103,7 @@ def run(args) -> int:
         if args.record:
             os.makedirs(os.path.dirname(os.path.abspath(args.record)), exist_ok=True)
             with open(args.record, "w") as f:
-                json.dump(dict(t0=emu.controller.t0, **emu.recording.to_json()), f)
+                json.dump(dict(t0=emu.controller.t0, blocks=emu.controller.block_poses(), **emu.recording.to_json()), f)
             print(f"emulate: recording: {args.record}", file=sys.stderr)
         emu.controller.close()
     return 0

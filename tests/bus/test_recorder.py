@@ -146,15 +146,25 @@ def test_recorder_is_thread_safe(tmp_path):
 
 
 def test_replay_in_twin(tmp_path):
-    from cell.sim_twin.world import HOME_JOINTS
+    """Recorded teleport commands replayed in a rebuilt twin end where the run ended; a
+    trajectory of a step that never reached verify (not executed) is not replayed."""
+    from cell.messages import Status, TrajectoryMsg
+    from cell.sim_twin.world import REFERENCE, World
     path = tmp_path / "twin.mcap"
-    rec = Recorder(path=path)
+    rec = Recorder(path=path, run={"task": SCENE.to_dict()})
     t0 = time.time_ns()
     rec.write(SceneMsg.of(SCENE, stage="scan"), t_ns=t0)
-    for i in range(20):
-        rec.write(ArmCommand(q=list(HOME_JOINTS), seq=i), t_ns=t0 + i * 10_000_000)
-    rec.write(SceneMsg.of(SCENE, stage="verify"), t_ns=t0 + 300_000_000)
+    w = World(SCENE, REFERENCE, full=True)
+    target = [0, SCENE.valley_y, 0.1, 1.5707963]            # a standing pier in the valley
+    w.teleport(0, (1.3, target[1], target[2]), (0.7071068, 0.0, 0.0, 0.7071068))
+    w.settle()
+    final = w.read_scene()
+    w.close()
+    rec.write(TrajectoryMsg(t=[], q=[], rate=0.0, step=0, mode="teleport", target=target), t_ns=t0 + 1)
+    rec.write(Status(stage="verify", step=0), t_ns=t0 + 2)
+    rec.write(TrajectoryMsg(t=[], q=[], rate=0.0, step=1, mode="teleport", target=[1, 0.6, 0.3, 0.0]), t_ns=t0 + 3)
+    rec.write(SceneMsg.of(final, stage="scan"), t_ns=t0 + 300_000_000)
     rec.close()
     res = replay_in_twin(read_recording(path))
-    assert res["commands"] == 20 and res["steps"] >= 20
-    assert res["max_divergence_cm"] < 1.0, res
+    assert res["commands"] == 1
+    assert res["max_divergence_cm"] < 0.1, res
