@@ -68,7 +68,7 @@ class Scripted:
 
     def plan(self, state) -> list:
         scene, _ = scene_from_state(as_state(state))
-        pls = scripted.plan(scene)
+        pls = scripted.plan(scene, joint_gap=0.0)     # teleport: decks end to end, no gripper
         if self.quantize:
             return [encode(p.index, p.y, p.z, p.theta) for p in pls]
         return pls

@@ -24,7 +24,7 @@ JOINT_GAP = 0.006            # decks meeting on a pier leave this gap: a gripper
 DECK_Z = CLIFF_HEIGHT + BLOCK_HALF_W
 
 
-def layout(scene: Scene):
+def layout(scene: Scene, joint_gap: float = None):
     """-> (piers [(index, y)], decks [(index, y_centre)], worst overlap) or None."""
     lo, hi = scene.faces
     blocks = list(enumerate(scene.blocks))
@@ -35,7 +35,7 @@ def layout(scene: Scene):
         piers = standard[:m]
         rest = [i for i, _ in blocks if i not in piers]
         for decks in itertools.permutations(rest, m + 1) if len(rest) > m else ():
-            cand = _fit(scene, lo, hi, piers, decks)
+            cand = _fit(scene, lo, hi, piers, decks, JOINT_GAP if joint_gap is None else joint_gap)
             if cand and (best is None or cand[2] > best[2]):
                 best = cand
         if best:
@@ -43,14 +43,14 @@ def layout(scene: Scene):
     return best
 
 
-def _fit(scene, lo, hi, piers, decks):
+def _fit(scene, lo, hi, piers, decks, gap):
     """Decks end to end starting CLIFF_OVERHANG onto cliff 0; piers under every joint."""
     lengths = [scene.blocks[i].length for i in decks]
     start = lo - CLIFF_OVERHANG
     joints, y = [], start
     for ln in lengths[:-1]:
-        y += ln + JOINT_GAP
-        joints.append(y - JOINT_GAP / 2)
+        y += ln + gap
+        joints.append(y - gap / 2)
     end = y + lengths[-1]
     if end < hi + MIN_OVERLAP:
         return None
@@ -58,19 +58,20 @@ def _fit(scene, lo, hi, piers, decks):
     for j in joints:                      # a pier centred under each joint carries both ends
         if not (lo + PIER_W / 2 + FACE_CLEARANCE <= j <= hi - PIER_W / 2 - FACE_CLEARANCE):
             return None
-        worst = min(worst, PIER_W / 2 - JOINT_GAP / 2)
+        worst = min(worst, PIER_W / 2 - gap / 2)
     ys, y = [], start                                             # deck centres
     for ln in lengths:
         ys.append(y + ln / 2)
-        y += ln + JOINT_GAP
+        y += ln + gap
     return [(p, j) for p, j in zip(piers, joints)], list(zip(decks, ys)), worst
 
 
-def plan(scene: Scene) -> list:
+def plan(scene: Scene, joint_gap: float | None = None) -> list:
     """Placements in build order (piers, then decks from cliff 0, then covers), or [] if no
     layout fits. The gap a gripper needs between two decks on a pier is a hole in the deck:
-    a spare block laid across it closes it (the shortest spare first)."""
-    lay = layout(scene)
+    a spare block laid across it closes it (the shortest spare first). joint_gap=0 lays the
+    decks end to end (teleport: no gripper to make room for)."""
+    lay = layout(scene, joint_gap)
     if lay is None:
         return []
     piers, decks, _ = lay
@@ -78,7 +79,7 @@ def plan(scene: Scene) -> list:
     out += [Placement(i, y, DECK_Z + 0.001, 0.0) for i, y in decks]
     used = {i for i, _ in piers} | {i for i, _ in decks}
     spare = sorted((i for i in range(len(scene.blocks)) if i not in used), key=lambda i: scene.blocks[i].length)
-    for (_, joint), i in zip(piers, spare):
+    for (_, joint), i in zip(piers if joint_gap != 0 else [], spare):
         out.append(Placement(i, joint, DECK_Z + 2 * BLOCK_HALF_W + 0.001, 0.0))
     return out
 

@@ -49,7 +49,8 @@ RETRIES = 3                  # connection attempts
 BACKOFF = 0.5                # s, doubled after each failed attempt
 START_TOL = 0.02             # rad: a trajectory must start this close to the arm
 TRACK_TOL = 0.08             # rad: measured joints this far from every recent sample abort the motion
-SETTLE_TOL = 0.01            # rad: the end of a trajectory is reached
+SETTLE_TOL = 0.002           # rad: the end of a trajectory is reached (blocks are released right after)
+SETTLE_MAX = 0.01            # rad: still this far after SETTLE_TIMEOUT: TRACKING
 SETTLE_TIMEOUT = 2.0         # s
 TRACK_EVERY = 10             # samples between two joint reads while streaming
 GRIP_MAX, GRIP_OPEN, GRIP_CLOSED = 850, 850, 450
@@ -636,10 +637,11 @@ class XArmDriver(Arm):
                 if err < SETTLE_TOL:
                     return
             time.sleep(0.02)
-        if err > TRACK_TOL:
+        if err > SETTLE_MAX:
             self._halt()
             self.error, self.error_detail = ErrorCode.TRACKING, f"{err:.3f} rad short of the goal"
             raise XArmError(ErrorCode.TRACKING, f"the arm stopped {err:.3f} rad short of the trajectory's end")
+        log.info("settled %.4f rad from the goal after %.1f s", err, SETTLE_TIMEOUT)
 
     def _halt(self, code: int = 0):
         """Stop the arm (one set_state(4); bounded by the command timeout)."""

@@ -50,24 +50,30 @@ def default_policy(arg) -> str:
 SCRIPTED_HEADLINE = 0.90
 
 
-def choose_designer(choice: str, policy: str) -> str:
+def choose_designer(choice: str, policy: str, explicit: bool) -> str:
+    """auto: the policy once its measured headline success reaches the scripted designer's.
+    A policy named with --policy must load (exit 2 otherwise); a broken default one is
+    passed over for the scripted designer, with a note."""
+    from ..designer.policy_file import load_policy
+    try:
+        card = load_policy(policy)[1] if (explicit or choice == "policy") else None
+    except UsageError:
+        raise
     if choice != "auto":
         return choice
-    import sys
-    from ..designer.policy_file import read_card
-    try:
-        card = read_card(policy)
-    except UsageError:
-        print(f"designer: scripted (no usable policy at {policy})", file=sys.stderr)
-        return "scripted"
+    if card is None:
+        try:
+            card = load_policy(policy)[1]
+        except UsageError as e:
+            print(f"designer: scripted ({e})")
+            return "scripted"
     ev = card.get("evaluation", {}).get("headline", {}).get("success_rate")
     if ev is None:
         ev = card.get("evaluation", {}).get("during_training", {}).get("eval_hard_7", 0.0)
     if ev >= SCRIPTED_HEADLINE:
         return "policy"
     print(f"designer: scripted baseline (policy {card.get('name', policy)} reaches {ev:.2f} on the headline "
-          f"distribution, the scripted designer {SCRIPTED_HEADLINE:.2f}; --designer policy to use it anyway)",
-          file=sys.stderr)
+          f"distribution, the scripted designer {SCRIPTED_HEADLINE:.2f}; --designer policy to use it anyway)")
     return "scripted"
 
 
@@ -85,7 +91,7 @@ def run(args) -> int:
     why = cannot_span(scene.lengths, scene.gap)
     if why:
         raise UsageError(f"materials cannot span the gap: {why} (nothing moved)")
-    designer = choose_designer(args.designer, default_policy(args.policy))
+    designer = choose_designer(args.designer, default_policy(args.policy), explicit=bool(args.policy))
     from ..build import run_build
     local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
     result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,

@@ -19,7 +19,8 @@ def recordings(tmp_path_factory):
     cfg = TaskConfig(n_choices=(5,), gap_range=(0.4, 0.5))
     scenes = [task_from_seed(s, cfg) for s in (1, 2)]
     for k, sc in enumerate(scenes):     # an untrained designer: runs end without a bridge
-        run_build(sc, str(pol), low_level="teleport", out=str(d / f"run{k}.mcap"), display=None, max_steps=4)
+        run_build(sc, str(pol), low_level="teleport", out=str(d / f"run{k}.mcap"), display=None, max_steps=4,
+                  scan="ground_truth", search=1)
     (d / "corrupt.mcap").write_bytes(b"\x89MCAP0\r\n" + b"garbage" * 10)
     return d, scenes
 
@@ -29,8 +30,11 @@ def test_tasks_from_recordings_reproduce_the_initial_scene(recordings):
     got = load_recordings(d)
     assert [s for s, _ in got.skipped] == ["corrupt.mcap"]          # skipped with a reason, no crash
     assert len(got.tasks) == 2 and {f["file"] for f in got.files} == {"run0.mcap", "run1.mcap"}
-    for task, truth in zip(got.tasks, scenes):
-        assert task.to_dict()["blocks"] == truth.validate().to_dict()["blocks"]
+    for k, (task, truth) in enumerate(zip(got.tasks, scenes)):
+        recorded = read_recording(d / f"run{k}.mcap").initial_scene       # exactly what was recorded
+        assert task.to_json() == recorded.validate().to_json()
+        for a, b in zip(task.blocks, truth.blocks):                        # ... which is the twin's truth
+            assert a.length == b.length and np.allclose(a.pos, b.pos, atol=1e-3)
         assert [c.pos for c in task.cliffs] == [tuple(c.pos) for c in truth.cliffs]
         t = as_task(task)
         assert t.lengths == truth.lengths and t.gap == pytest.approx(truth.gap, abs=1e-12)
