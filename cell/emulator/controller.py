@@ -503,21 +503,8 @@ class EmulatedController:
         a = self.arm
         g.update(target=target, active=True, steps=0, still=0, last=None, status=1,
                  closing=width < self._gap() - 1e-4)
-        finger = float(np.clip((FINGER_OPEN_GAP - width) / 2, FINGER_OPEN, FINGER_CLOSED))
-        if g["closing"] and self._block_in_reach(width):
-            finger = FINGER_CLOSED            # on an object the gripper squeezes at its force limit (as TwinArm)
-        a._command_fingers(finger)
+        a._command_fingers(float(np.clip((FINGER_OPEN_GAP - width) / 2, FINGER_OPEN, FINGER_CLOSED)))
         self._event(f"gripper -> {target}")
-
-    def _block_in_reach(self, width) -> bool:
-        """A block between the pads that the target opening would touch."""
-        a = self.arm
-        tpos = np.array(a.p.getLinkState(a.body, a.tcp, computeForwardKinematics=True)[4])
-        for b in a.world.blocks:
-            pos = np.array(a.p.getBasePositionAndOrientation(b)[0])
-            if np.linalg.norm(pos - tpos) < 0.12 and width < 2 * 0.025 + 0.002:
-                return True
-        return False
 
     def _grip_tick(self):
         g = self.grip

@@ -91,3 +91,12 @@ def test_stalled_controller_times_the_sdk_out(emulator, sdk):
     t = time.monotonic()
     code, _ = api.get_state()
     assert code == 3 and time.monotonic() - t < 1.0       # XCONF.UxbusState.ERR_TOUT: no reply in time
+
+
+def test_scene_port_serves_the_emulated_world(emulator):
+    from cell.emulator import fetch_scene
+    emu = emulator()
+    scene = fetch_scene(emu.host)
+    assert scene.source == "emulator" and len(scene.blocks) == 3
+    np.testing.assert_allclose([b.pos for b in scene.blocks], emu.controller.block_poses(), atol=1e-9)
+    np.testing.assert_allclose(scene.joints, emu.controller.joints()[0], atol=1e-9)
