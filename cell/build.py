@@ -46,6 +46,33 @@ def live_display(stage, step, elapsed, detail):
         print(f"[{elapsed:6.1f} s] step {step:2d}  {stage:8s} {detail}", file=sys.stderr, flush=True)
 
 
+def _connect_xarm(ip, low_level, serve_local, config, speed, yes):
+    """The real arm behind the safety gate; the scene comes from the world the arm acts in
+    (today: an emulator's scene port; a live camera scan once the scan poses are reachable)."""
+    from .config import load_config
+    from .drivers.safety import SafetyGate
+    from .drivers.xarm import XArmDriver, XArmError
+    from .emulator import fetch_scene
+    from .errors import Fault, UsageError
+    if low_level != "motion":
+        raise UsageError("--arm xarm: only --low-level motion moves a real arm")
+    if "twin" not in serve_local:
+        raise UsageError("--arm xarm: the twin component runs with the arm (no --remote twin)")
+    cfg = config if config is not None else load_config()
+    hw = XArmDriver.from_config(cfg, ip=ip, speed=speed, gate=SafetyGate(cfg, speed=speed, yes=yes))
+    try:
+        hw.connect()
+    except XArmError as e:
+        raise Fault(f"xarm {ip}: {e.detail or e}") from None
+    try:
+        fetch_scene(ip or cfg.arm.ip, timeout=1.0)
+    except OSError:
+        hw.close()
+        raise UsageError("--arm xarm: no scene source: a live camera scan is not wired to the arm yet "
+                         "(an emulator serves its world on its scene port)") from None
+    return hw, (lambda: fetch_scene(ip or cfg.arm.ip))
+
+
 def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = None, low_level: str = "motion",
               out: str | None = None, gui: bool = False, seed: int = 0, yes: bool = False, speed: float = 0.3,
               designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
@@ -56,8 +83,9 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
     from .designer.policy_file import load_policy
     from .recorder import Recorder
     from .errors import UsageError
-    if arm != "twin":
-        raise UsageError("--arm xarm: the xArm driver is not available in this version")
+    hw = scene_source = None
+    if arm == "xarm":
+        hw, scene_source = _connect_xarm(ip, low_level, serve_local, config, speed, yes)
     # validated in full before anything is recorded or moved
     card = load_policy(policy)[1] if designer == "policy" else {"name": "scripted"}
     bus = bus or Bus.open(config)
@@ -70,7 +98,8 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
                                                                 if scan == "perception" else "ground truth of the twin"),
                                               designer=designer)).start()
         if "twin" in serve_local:
-            twin = TwinService(bus, scene, low_level=low_level, gui=gui, seed=seed, scan=scan)
+            twin = TwinService(bus, scene, low_level=low_level, gui=gui, seed=seed, scan=scan, hw=hw,
+                               scene_source=scene_source)
             services.append(twin)
         if "planner" in serve_local:
             services.append(PlannerService(bus, low_level=low_level, seed=seed))
@@ -88,6 +117,8 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             render = twin.world.render(Camera(eye=(2.1, v - 0.6, 0.75), target=(1.3, v, 0.15)))[0]
         return BuildResult(report, str(rec.path) if rec else None, render)
     finally:
+        if hw is not None:
+            hw.close()
         for svc in services:
             if hasattr(svc, "close"):
                 svc.close()

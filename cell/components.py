@@ -114,7 +114,7 @@ class TwinService:
     arm states on the bus, and e-stop."""
 
     def __init__(self, bus, scene: Scene, low_level: str = "motion", gui: bool = False, seed: int = 0,
-                 rate: float = 100.0, scan: str = "perception"):
+                 rate: float = 100.0, scan: str = "perception", hw=None, scene_source=None):
         from .sim_twin.world import REFERENCE, World
         self.bus = bus
         self.world = World(scene, REFERENCE, full=True, gui=gui, seed=seed)
@@ -130,6 +130,11 @@ class TwinService:
             from .drivers.twin import TwinArm
             self.arm = TwinArm(self.world, seed=seed)
             self.arm.connect()
+        self.hw, self.scene_source = None, scene_source
+        if hw is not None:       # a real arm: the gate dry-runs on this twin, the twin follows the arm
+            from .drivers.safety import TwinMirror
+            self.hw = TwinMirror(hw, self.arm)
+            self.hw.sync()
         bus.subscribe(ESTOP, self._on_estop)
         bus.serve(RPC_SCAN, self.scan)
         bus.serve(RPC_EXECUTE, self.execute)
@@ -146,6 +151,13 @@ class TwinService:
         """The first scan goes through perception (the twin's RealSense, ArUco markers); later
         ones read the twin's state: mid-build, placed blocks cover each other's markers, and a
         dry run's closed loop designs from the scene as it really is."""
+        if self.hw is not None:
+            with self._lock:
+                scene = self.scene_source()
+                scene.joints = list(map(float, self.hw.state().joints))
+                self.world.load_scene(scene, redraw_restitution=False)
+                self.hw.sync()
+                return SceneMsg.of(scene, stage="scan", source="xarm")
         with self._lock:
             self.scans += 1
             if self.scan_mode == "perception" and self.scans == 1:
@@ -160,6 +172,8 @@ class TwinService:
             return SceneMsg.of(self.world.read_scene(), stage="scan", source="ground_truth")
 
     def execute(self, traj: TrajectoryMsg) -> Status:
+        if self.hw is not None:
+            return self._execute_hw(traj)
         if self.estopped.is_set():
             raise Fault("twin: e-stopped; nothing executed")
         with self._lock:
@@ -178,6 +192,21 @@ class TwinService:
                 if not res.ok:    # the twin was restored: the step is a no-op
                     return Status(stage="execute_failed", step=traj.step, elapsed=time.monotonic() - t0,
                                   detail=f"{res.phase}: {res.error.name if res.error else ''} {res.detail}")
+            return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
+
+    def _execute_hw(self, traj: TrajectoryMsg) -> Status:
+        from .drivers.base import DriverError
+        if traj.mode == "teleport":
+            raise Fault("xarm: --low-level teleport cannot move a real arm")
+        if self.estopped.is_set():
+            raise Fault("xarm: e-stopped; nothing executed")
+        with self._lock:
+            t0 = time.monotonic()
+            self.hw.on_step = self._publish_state
+            try:
+                self.hw.execute_msg(traj, stop=self.estopped)
+            except DriverError as e:          # a real arm cannot undo: a fault, the arm stopped
+                raise Fault(f"xarm: {e}") from None
             return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
 
     def _publish_state(self, state):

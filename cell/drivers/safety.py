@@ -185,6 +185,11 @@ class SafetyGate:
         from ..planner.failures import PlanFailure
         from ..planner.timing import validate
         ch = self._checker_for(scene, twin)
+        if ch.held is not None:   # the held block may rest where it is picked and where it is put down
+            from ..planner.frames import pose
+            T_fb = pose(*ch._held_pq)
+            ends = [(self._robot.fk(q) @ T_fb)[:3, 3] for q in (traj.q[0], traj.q[-1])]
+            ch._rest_at = list(ch._rest_at) + ends
         try:
             validate(traj, self.limits, ch)
         except PlanFailure as e:

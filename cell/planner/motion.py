@@ -151,9 +151,16 @@ class CollisionChecker:
     def valid(self, q) -> bool:
         return self.collision(q) is None
 
+    fence = None                              # (min xyz, max xyz) the TCP must stay in, table frame
+
     def collision(self, q) -> str | None:
-        """None when collision-free, else a short description of the first contact found."""
+        """None when collision-free, else a short description of the first contact found
+        (leaving the workspace fence counts: a path the safety gate would refuse is no path)."""
         self.checks += 1
+        if self.fence is not None:
+            tcp = self.robot.tcp_pose(q)[:3, 3]
+            if np.any(tcp < self.fence[0]) or np.any(tcp > self.fence[1]):
+                return "fence: the TCP at " + str(np.round(tcp, 3).tolist())
         p, body = self.p, self.body
         p.resetJointStatesMultiDof(body, self.robot.arm_joints, [[float(v)] for v in q])  # 1 call, ~9 us
         held = None

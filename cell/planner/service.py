@@ -64,8 +64,13 @@ class MotionPlanner:
     # 0.555 -> 0.685 with them, planning p95 still < 0.5 s)
     GRASP_OFFSETS = (0.0, 0.04, -0.04, 0.07, -0.07)
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, fence=None):
         self.planner = PickPlacePlanner(seed=seed, grasp_offsets=self.GRASP_OFFSETS)
+        if fence is None:
+            from ..config import load_config
+            f = load_config().fence
+            fence = (f.min, f.max)
+        self.planner.checker.fence = (np.asarray(fence[0], float), np.asarray(fence[1], float))
 
     def plan(self, scene, placement, step: int) -> TrajectoryMsg:
         t0 = time.perf_counter()

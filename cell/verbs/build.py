@@ -91,6 +91,7 @@ def run(args) -> int:
     why = cannot_span(scene.lengths, scene.gap)
     if why:
         raise UsageError(f"materials cannot span the gap: {why} (nothing moved)")
+    from ..config import load_config
     designer = choose_designer(args.designer, default_policy(args.policy), explicit=bool(args.policy))
     from ..build import run_build
     local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
@@ -98,6 +99,7 @@ def run(args) -> int:
                        low_level=args.low_level, out=args.out, gui=args.gui, seed=args.seed,
                        yes=args.yes, speed=args.speed, designer=designer,
                        serve_local=local, bus=bus_from_args(args),
+                       config=load_config(args.config) if args.config else None,
                        scan="ground_truth" if args.ground_truth else "perception",
                        search=1 if designer == "scripted" else args.search, budget=args.budget)
     if result.report.fault:
