@@ -77,7 +77,8 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
               out: str | None = None, gui: bool = False, seed: int = 0, yes: bool = False, speed: float = 0.3,
               designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
               display=live_display, bus=None, record: bool = True, max_steps: int = 30,
-              scan: str = "perception", search: int = 1, budget: float = 30.0) -> BuildResult:
+              scan: str = "perception", search: int = 1, budget: float = 30.0,
+              video: str | None = None) -> BuildResult:
     from .bus import Bus
     from .components import DesignerService, PlannerService, TwinService
     from .designer.policy_file import load_policy
@@ -106,8 +107,12 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
         if "designer" in serve_local:
             services.append(DesignerService(bus, policy, scripted=(designer == "scripted"), search_k=search,
                                             search_budget=budget, seed=seed))
+        if video and "twin" in serve_local:
+            twin.start_video(video)
         ctl = Controller(bus, display=display, max_steps=max_steps)
         report = ctl.run()
+        if video and "twin" in serve_local:
+            twin.stop_video()
         if display and sys.stderr.isatty():
             print(file=sys.stderr)
         render = None

@@ -130,6 +130,8 @@ class TwinService:
             from .drivers.twin import TwinArm
             self.arm = TwinArm(self.world, seed=seed)
             self.arm.connect()
+        self.video = None                  # (cv2.VideoWriter, Camera) while --video records
+        self._frames = 0
         self.hw, self.scene_source = None, scene_source
         if hw is not None:       # a real arm: the gate dry-runs on this twin, the twin follows the arm
             from .drivers.safety import TwinMirror
@@ -182,6 +184,7 @@ class TwinService:
                 i, y, z, theta = traj.target
                 self.world.teleport(int(i), (1.3, y, z), (math.sin(theta / 2), 0, 0, math.cos(theta / 2)))
                 self.world.settle()
+                self._frame()
             else:
                 from .drivers.base import execute_plan
                 from .planner.service import ExecutablePlan
@@ -209,7 +212,35 @@ class TwinService:
                 raise Fault(f"xarm: {e}") from None
             return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
 
+    def start_video(self, path: str, fps: float = 10.0):
+        """Render the build from a twin camera into an MP4 (every 1/fps s of twin time)."""
+        import cv2
+        from .sim_twin.world import Camera
+        v = self.world.read_scene().valley_y
+        cam = Camera(eye=(2.1, v - 0.6, 0.75), target=(1.3, v, 0.15), width=480, height=360)
+        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (cam.width, cam.height))
+        if not writer.isOpened():
+            raise Fault(f"--video {path}: OpenCV cannot write an MP4 here")
+        self.video = (writer, cam, max(1, int(round(100.0 / fps))))
+        self._frame()
+
+    def _frame(self):
+        if self.video is not None:
+            writer, cam, _ = self.video
+            writer.write(self.world.render(cam)[0][..., ::-1].copy())
+
+    def stop_video(self):
+        if self.video is not None:
+            for _ in range(10):        # hold the last picture for a second
+                self._frame()
+            self.video[0].release()
+            self.video = None
+
     def _publish_state(self, state):
+        if self.video is not None:
+            self._frames += 1
+            if self._frames % self.video[2] == 0:
+                self._frame()
         self.bus.publish(ARM_STATE, ArmState(t=time.time(), q=list(map(float, state.joints)),
                                              qd=list(map(float, state.velocities)), gripper=float(state.gripper),
                                              error_code=int(state.error_code), warn_code=int(state.warning_code)))

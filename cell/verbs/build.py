@@ -31,6 +31,7 @@ def add_args(p):
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="design search budget per bridge, s")
     p.add_argument("--ground-truth", action="store_true",
                    help="(twin) skip perception: the first scan reads the twin's state")
+    p.add_argument("--video", metavar="FILE.mp4", help="render the build from a twin camera into an MP4")
     p.add_argument("--gui", action="store_true")
     p.add_argument("--yes", action="store_true", help="do not ask the operator to confirm motion on hardware")
     p.add_argument("--speed", type=float, default=0.3, help="speed scale on hardware (0-1]")
@@ -82,6 +83,8 @@ def run(args) -> int:
         raise UsageError("--arm xarm needs --ip ADDRESS")
     if not 0 < args.speed <= 1:
         raise UsageError(f"--speed: must be within (0, 1], got {args.speed}")
+    if args.video and not args.video.endswith(".mp4"):
+        raise UsageError(f"--video: expected a .mp4 file, got {args.video}")
     if args.search < 1 or args.budget <= 0:
         raise UsageError("--search must be >= 1 and --budget > 0")
     if args.out and not args.out.endswith(".mcap"):
@@ -101,7 +104,8 @@ def run(args) -> int:
                        serve_local=local, bus=bus_from_args(args),
                        config=load_config(args.config) if args.config else None,
                        scan="ground_truth" if args.ground_truth else "perception",
-                       search=1 if designer == "scripted" else args.search, budget=args.budget)
+                       search=1 if designer == "scripted" else args.search, budget=args.budget,
+                       video=args.video)
     if result.report.fault:
         from ..errors import Fault
         if result.recording:
