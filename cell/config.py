@@ -68,8 +68,8 @@ class CameraConfig:
 @dataclass
 class FenceConfig:
     """The workspace box (table frame, metres) the tool centre point must stay inside."""
-    min: list = field(default_factory=lambda: [0.30, -0.30, 0.00])
-    max: list = field(default_factory=lambda: [1.75, 1.50, 1.00])
+    min: list = field(default_factory=lambda: [0.40, -0.20, 0.00])
+    max: list = field(default_factory=lambda: [1.70, 1.40, 0.90])
 
 
 @dataclass

@@ -137,7 +137,9 @@ def test_driver_with_the_gate_sends_nothing_it_refuses(emulator, home, scene):
         traj = _path(home, [0.3, 0, 0, 0, 0, 0, 0])
         d.execute(traj)                                              # passes the gate, runs at 30 %
         (stream,) = emu.recording.summary()["streams"]
-        assert stream["duration"] == pytest.approx(traj.duration / 0.3, rel=0.1)
+        # scaled to 30 %: the trajectory is re-timed, so it holds ~1/0.3 as many samples
+        # (counted, not timed: wall-clock rates on a shared host are noise)
+        assert stream["samples"] == pytest.approx(len(traj) / 0.3, rel=0.05)
         np.testing.assert_allclose(d.state().joints, traj.q[-1], atol=0.01)
     finally:
         d.close()
