@@ -23,6 +23,7 @@ from .scene import Scene
 RPC_SCAN, RPC_EXECUTE = "rpc/scan", "rpc/execute"
 RPC_DESIGN, RPC_PLAN = "rpc/design", "rpc/plan"
 COMPONENTS = ("designer", "planner", "twin")
+STATE_HZ = 100.0                     # arm states on the bus, wall clock
 
 
 def instruction_of(p: Placement | None, scene: Scene, step: int, source: str) -> Instruction:
@@ -131,6 +132,7 @@ class TwinService:
             self.arm = TwinArm(self.world, seed=seed)
             self.arm.connect()
         self.video = None                  # (cv2.VideoWriter, Camera) while --video records
+        self._last_state = 0.0
         self._frames = 0
         self.hw, self.scene_source = None, scene_source
         if hw is not None:       # a real arm: the gate dry-runs on this twin, the twin follows the arm
@@ -241,6 +243,12 @@ class TwinService:
             self._frames += 1
             if self._frames % self.video[2] == 0:
                 self._frame()
+        # at most STATE_HZ on the wall clock: the twin plays faster than real time, and its
+        # 100 Hz of twin time would flood the bus and the recorder (a real arm is real time)
+        now = time.monotonic()
+        if now - self._last_state < 1.0 / STATE_HZ:
+            return
+        self._last_state = now
         self.bus.publish(ARM_STATE, ArmState(t=time.time(), q=list(map(float, state.joints)),
                                              qd=list(map(float, state.velocities)), gripper=float(state.gripper),
                                              error_code=int(state.error_code), warn_code=int(state.warning_code)))
