@@ -2,7 +2,6 @@
 served elsewhere), the controller, and what the operator gets back."""
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -83,12 +82,11 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
     from .components import DesignerService, PlannerService, TwinService
     from .designer.policy_file import load_policy
     from .recorder import Recorder
-    from .errors import UsageError
+    # validated in full before anything is recorded or moved
+    card = load_policy(policy)[1] if designer == "policy" else {"name": "scripted"}
     hw = scene_source = None
     if arm == "xarm":
         hw, scene_source = _connect_xarm(ip, low_level, serve_local, config, speed, yes)
-    # validated in full before anything is recorded or moved
-    card = load_policy(policy)[1] if designer == "policy" else {"name": "scripted"}
     bus = bus or Bus.open(config)
     rec = None
     services = []

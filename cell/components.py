@@ -17,7 +17,7 @@ import time
 
 from .designer.env import Placement
 from .errors import Fault
-from .messages import ARM_STATE, ESTOP, SCENE, ArmState, EStop, Instruction, SceneMsg, Status, TrajectoryMsg
+from .messages import ARM_STATE, ESTOP, SCENE, ArmState, EStop, Instruction, LogMsg, SceneMsg, Status, TrajectoryMsg
 from .scene import Scene
 
 RPC_SCAN, RPC_EXECUTE = "rpc/scan", "rpc/execute"
@@ -69,6 +69,9 @@ class DesignerService:
             from .designer import scripted
             if step == 0:
                 self._queue = scripted.plan(scene)
+                if not self._queue:
+                    self.bus.publish("log", LogMsg(level="warning", text=scripted.explain_infeasible(scene),
+                                                   source="designer"))
             p = self._queue.pop(0) if self._queue else None
             return instruction_of(p, scene, step, "scripted")
         if self.search is not None:

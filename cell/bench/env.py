@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ..designer.env import DesignEnv, bin_to_unit, decode
+from ..designer.env import bin_to_unit, decode
 from ..designer.observation import in_reach, y_span
 from ..scene import BLOCK_HALF_W, CLIFF_X
 from ..sim_twin.world import FAST, REFERENCE, World, HOME_JOINTS

@@ -12,7 +12,6 @@ import subprocess
 import time
 from pathlib import Path
 
-import torch
 
 from ..errors import UsageError
 from ..scene import BLOCK_HALF_W, CLIFF_HALF, CLIFF_X, L, MAX_BLOCKS

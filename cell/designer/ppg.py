@@ -13,7 +13,6 @@ with the batch.
 from __future__ import annotations
 
 import collections
-import copy
 import csv
 import math
 import os

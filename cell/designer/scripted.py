@@ -11,7 +11,7 @@ from __future__ import annotations
 import itertools
 import math
 
-from ..scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, L, Scene
+from ..scene import BLOCK_HALF_W, CLIFF_HEIGHT, L, Scene
 from .env import Placement
 
 PIER_W = 2 * BLOCK_HALF_W
@@ -89,5 +89,3 @@ def explain_infeasible(scene: Scene) -> str:
     return (f"no scripted layout: {len(scene.blocks)} blocks totalling {total * 100:.0f} cm cannot deck a "
             f"{scene.gap * 100:.1f} cm gap with standard-block piers")
 
-
-__all__ = ["plan", "layout", "explain_infeasible", "CLIFF_X"]

@@ -51,5 +51,6 @@ def run(args) -> int:
                       f"theta {r['theta_deg']:+.1f} deg{'  [bridge stands]' if r['success'] else ''}")
         print(f"verdict: {'bridge stands' if ok else 'no bridge'} after {len(steps)} steps "
               f"(gap {scene.gap * 100:.1f} cm, policy {args.policy})")
-    print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy, search=args.search)) if args.json else "", end="\n" if args.json else "")
+    if args.json:
+        print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy, search=args.search)))
     return 0 if ok else 1

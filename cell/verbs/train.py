@@ -99,7 +99,7 @@ def run(args) -> int:
 
     if args.backend == "ray":
         try:
-            import ray  # noqa: F401
+            import ray  # noqa: F401  (only: is it installed?)
         except ImportError:
             raise UsageError("--backend ray: ray is not installed (pip install 'bridge-cell[ray]')") from None
     init = None
