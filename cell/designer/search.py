@@ -223,16 +223,8 @@ class SimPool:
         return out, exhausted or nxt < len(jobs)
 
     def close(self):
-        for c in self.conns:
-            try:
-                c.send(None)
-                c.recv()
-            except (BrokenPipeError, EOFError, OSError):
-                pass
-        for proc in self.procs:
-            proc.join(timeout=2)
-            if proc.is_alive():
-                proc.terminate()
+        from .vec_env import close_workers
+        close_workers(self.conns, self.procs, None)
         self.conns, self.procs = [], []
 
 

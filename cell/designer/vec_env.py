@@ -76,6 +76,20 @@ def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=
         conn.send(getattr(group, cmd)(arg))
 
 
+def close_workers(conns, procs, message):
+    """Ask each worker to stop (it answers once), then join; a worker that hangs is terminated."""
+    for c in conns:
+        try:
+            c.send(message)
+            c.recv()
+        except (BrokenPipeError, EOFError, OSError):
+            pass
+    for proc in procs:
+        proc.join(timeout=2)
+        if proc.is_alive():
+            proc.terminate()
+
+
 class _Runner:
     """Scatter/gather over groups; subclasses say how a group is called."""
 
@@ -152,16 +166,7 @@ class VecEnv(_Runner):
         return [c.recv() for c in self.conns]
 
     def close(self):
-        for c in self.conns:
-            try:
-                c.send(("close", None))
-                c.recv()
-            except (BrokenPipeError, EOFError, OSError):
-                pass
-        for proc in self.procs:
-            proc.join(timeout=2)
-            if proc.is_alive():
-                proc.terminate()
+        close_workers(self.conns, self.procs, ("close", None))
         self.conns, self.procs = [], []
 
 
