@@ -54,7 +54,7 @@ def _make_set(n: int, seed: int):
     narrow = TaskConfig(n_choices=(3, 5, 7), gap_range=(0.15, 0.26))   # one block can span: bridges occur
     while len(cases) < n:
         world.load_scene(sample_task(rng, narrow if rng.random() < 0.5 else cfg))
-        faces = _faces(world)
+        faces = world.faces()
         for _ in range(int(rng.integers(0, 4))):               # a partial structure first
             i, pos, quat = _resting(world, rng, faces)
             world.teleport(i, pos, quat)
@@ -69,12 +69,6 @@ def _make_set(n: int, seed: int):
         cases.append((state, i, pos, quat, kind))
     world.close()
     return cases
-
-
-def _faces(world):
-    lo = world.p.getBasePositionAndOrientation(world.cliffs[0])[0][1] + world.cliff_half[0][1]
-    hi = world.p.getBasePositionAndOrientation(world.cliffs[1])[0][1] - world.cliff_half[1][1]
-    return lo, hi
 
 
 def _resting(world, rng, faces, deck=False):

@@ -141,10 +141,7 @@ class DesignEnv:
 
     # -- views ---------------------------------------------------------------------------------
     def faces(self):
-        w = self.world
-        lo = w.p.getBasePositionAndOrientation(w.cliffs[0])[0][1] + w.cliff_half[0][1]
-        hi = w.p.getBasePositionAndOrientation(w.cliffs[1])[0][1] - w.cliff_half[1][1]
-        return lo, hi
+        return self.world.faces()
 
     def observe(self) -> np.ndarray:
         w = self.world

@@ -288,9 +288,14 @@ class World:
         return True
 
     # -- the success test (FACTS §1.5) ------------------------------------------------------------
-    def ray_ys(self) -> np.ndarray:
+    def faces(self) -> tuple:
+        """Inner faces of the cliffs along y (low, high)."""
         lo = self.p.getBasePositionAndOrientation(self.cliffs[0])[0][1] + self.cliff_half[0][1]
         hi = self.p.getBasePositionAndOrientation(self.cliffs[1])[0][1] - self.cliff_half[1][1]
+        return lo, hi
+
+    def ray_ys(self) -> np.ndarray:
+        lo, hi = self.faces()
         n = max(1, int(round((hi - lo) / RAY_SPACING)))
         return np.linspace(lo - 0.001, hi + 0.001, n)
 

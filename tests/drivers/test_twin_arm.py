@@ -4,19 +4,12 @@ import pytest
 
 from cell.drivers.base import DriverError, ErrorCode, execute_plan
 from cell.drivers.twin import TwinArm
-from cell.planner.pick_place import PickPlacePlanner, PlanResult
+from cell.planner.pick_place import PlanResult
 from cell.planner.robot import Limits
 from cell.planner.timing import time_path
 from cell.scene import make_scene
 
 PIER = (0, (1.3, 0.6, 0.1), (0.7071067811865476, 0.0, 0.0, 0.7071067811865476))
-
-
-@pytest.fixture(scope="module")
-def planner():
-    pl = PickPlacePlanner(seed=0)
-    yield pl
-    pl.robot.world.close()
 
 
 @pytest.fixture

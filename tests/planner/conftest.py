@@ -6,14 +6,6 @@ import pytest
 from cell.scene import make_scene
 
 
-@pytest.fixture(scope="module")
-def planner():
-    from cell.planner.pick_place import PickPlacePlanner
-    pl = PickPlacePlanner(seed=0)
-    yield pl
-    pl.robot.world.close()
-
-
 @pytest.fixture
 def simple_scene():
     """Three standard blocks in their slots, a 0.6 m gap centred at y = 0.6."""
