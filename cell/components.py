@@ -210,12 +210,33 @@ class TwinService:
             raise Fault("xarm: e-stopped; nothing executed")
         with self._lock:
             t0 = time.monotonic()
+            why = self._dry_run_whole(traj)
+            if why:               # nothing has moved: a failed plan, the designer is asked again
+                return Status(stage="execute_failed", step=traj.step, elapsed=time.monotonic() - t0,
+                              detail=f"twin dry run of the whole pick-and-place: {why}")
             self.hw.on_step = self._publish_state
             try:
                 self.hw.execute_msg(traj, stop=self.estopped)
             except DriverError as e:          # a real arm cannot undo: a fault, the arm stopped
                 raise Fault(f"xarm: {e}") from None
             return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
+
+    def _dry_run_whole(self, traj: TrajectoryMsg) -> str | None:
+        """Play the whole pick-and-place in the twin first, then put the twin back. The gate
+        dry-runs each segment again before it reaches the arm, but a segment refused half-way
+        (after the grasp) would leave a block in the gripper; refused here, nothing moved."""
+        from .drivers.base import execute_plan
+        from .planner.service import ExecutablePlan
+        arm = self.arm
+        snap = arm.save()
+        on_step, arm.on_step = arm.on_step, None
+        try:
+            res = execute_plan(arm, ExecutablePlan(traj))
+        finally:
+            arm.on_step = on_step
+            arm.restore(snap)
+            arm.discard(snap)
+        return None if res.ok else f"{res.phase}: {res.error.name if res.error else ''} {res.detail}".strip()
 
     def start_video(self, path: str, fps: float = 10.0):
         """Render the build from a twin camera into an MP4 (every 1/fps s of twin time)."""

@@ -117,6 +117,8 @@ class Recorder:
         self.arm_links = arm_links
         self.count = 0
         self.bytes = 0
+        self.cpu_s = 0.0                # CPU seconds spent in the recorder's own code (all its threads)
+        self._cpu_lock = threading.Lock()
         self.undecodable = 0
         self._lock = threading.Lock()
         self._file = _Unbuffered(self.path)
@@ -167,13 +169,27 @@ class Recorder:
 
     def _flush_loop(self, every):
         while not self._stop.wait(every):
+            c0 = time.thread_time()
             with self._lock:
                 if self._closed:
                     return
                 self._w.flush()
+            self._spent(c0)
+
+    def _spent(self, c0: float):
+        dt = time.thread_time() - c0
+        with self._cpu_lock:
+            self.cpu_s += dt
 
     # -- writing -----------------------------------------------------------------------------------
     def _on_sample(self, data: bytes, k: str):
+        c0 = time.thread_time()
+        try:
+            self._record_sample(data, k)
+        finally:
+            self._spent(c0)
+
+    def _record_sample(self, data: bytes, k: str):
         # fast path: a message needing no Foxglove conversion is recorded as sent once its
         # envelope names a known kind and version (the body is decoded on replay)
         m = _PEEK.match(data)

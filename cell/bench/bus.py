@@ -8,7 +8,12 @@
    stepped 10 ms of simulated time per tick, an ArmState published per tick, status and
    instructions now and then - without and with a Recorder subscribed on the same session,
    interleaved repeats (minimum), CPU time of the whole process. `recorder_overhead(build=...)` takes
-   any build(bus, ticks) callable, so the real twin build can be measured the same way.
+   any build(bus, ticks) callable;
+4. recorder overhead on a real twin build (`--build-pairs`, 0 to skip): the scripted seed-3
+   build (perception off, motion planning, twin execution) with and without recording. Its
+   CPU varies run to run by ±15 % by itself (time-bounded planning), so the A/B is printed
+   but the verdict is the accounted cost: the recorder's own thread CPU plus the bus's cost of
+   delivering to one more subscriber (fixed-work A/B), over the build's CPU.
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ def add_args(p):
     p.add_argument("--seconds", type=float, default=3.0, help="recorder throughput duration")
     p.add_argument("--ticks", type=int, default=1500, help="build-loop ticks per A/B run")
     p.add_argument("--repeats", type=int, default=5, help="A/B pairs (interleaved)")
+    p.add_argument("--build-pairs", type=int, default=2, help="real twin builds with/without the recorder (0: skip)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -195,12 +201,84 @@ def _start_recorder(bus, path, where):
     return _InProcess(bus, path) if where == "process" else _InThread(bus, path)
 
 
+# -- overhead on a real twin build ---------------------------------------------------------------------
+def _real_build(record: bool, out: str):
+    from ..build import run_build
+    from ..errors import Fault
+    from ..paths import DEFAULT_TELEPORT_POLICY
+    from ..replay import read_recording
+    from ..tasks import HEADLINE, TaskConfig, task_from_seed
+    scene = task_from_seed(3, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]))
+    c0, w0 = time.process_time(), time.perf_counter()
+    r = run_build(scene, str(DEFAULT_TELEPORT_POLICY), designer="scripted", display=None, record=record,
+                  out=out, scan="ground_truth", seed=3)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    if not r.verified:
+        raise Fault("bench bus: the seed-3 build did not verify; the comparison needs the same build both ways")
+    msgs = len(read_recording(out).messages) if record else 0
+    return cpu, wall, r.recorder_cpu_s or 0.0, msgs
+
+
+def delivery_cost(n: int = 20000, rounds: int = 5) -> float:
+    """CPU seconds per message that one extra `**` subscriber (doing nothing) adds to a session
+    publishing arm states: interleaved A/B on a fixed loop, median of the differences."""
+    import statistics
+    bus = Bus.open()
+    msgs = [ArmState(t=0.0, q=_q(i), qd=[0.0] * 7) for i in range(n)]
+    diffs = []
+    try:
+        def loop():
+            c0 = time.process_time()
+            for m in msgs:
+                bus.publish("arm/state", m)
+            time.sleep(0.2)                       # let the last deliveries land
+            return time.process_time() - c0
+        for _ in range(rounds):
+            bare = loop()
+            sub = bus.subscribe("**", lambda data, k: None, raw=True)
+            with_sub = loop()
+            sub.undeclare()
+            diffs.append((with_sub - bare) / n)
+    finally:
+        bus.close()
+    return max(0.0, statistics.median(diffs))
+
+
+def build_overhead(pairs: int = 2, log=None) -> dict:
+    """The recorder on real seed-3 twin builds: A/B per interleaved pair, and the accounted cost."""
+    import statistics
+    pr = []
+    with tempfile.TemporaryDirectory() as d:
+        _real_build(True, f"{d}/warm-up.mcap")         # imports, caches, first worlds: not measured
+        for k in range(pairs):
+            order = (False, True) if k % 2 == 0 else (True, False)
+            got = {rec: _real_build(rec, f"{d}/r{k}.mcap") for rec in order}
+            pr.append(got)
+            if log:
+                a, b = got[False], got[True]
+                log(f"  pair {k + 1}: build CPU {a[0]:.2f} -> {b[0]:.2f} s ({100 * (b[0] / a[0] - 1):+.1f} %), "
+                    f"recorder's own CPU {b[2]:.3f} s over {b[3]} messages")
+    per_msg = delivery_cost()
+    ab = [p[True][0] / p[False][0] - 1 for p in pr]
+    acc = [(p[True][2] + per_msg * p[True][3]) / p[False][0] for p in pr]
+    return {"pairs": pairs,
+            "cpu_s": {"without": [round(p[False][0], 3) for p in pr], "with": [round(p[True][0], 3) for p in pr]},
+            "wall_s": {"without": [round(p[False][1], 3) for p in pr], "with": [round(p[True][1], 3) for p in pr]},
+            "ab_cpu_overhead_pct": [round(100 * x, 2) for x in ab],
+            "recorder_cpu_s": [round(p[True][2], 4) for p in pr], "messages": [p[True][3] for p in pr],
+            "delivery_us_per_message": round(per_msg * 1e6, 2),
+            "accounted_overhead_pct": round(100 * statistics.median(acc), 3),
+            "goal_pct": GOAL_OVERHEAD_PCT}
+
+
 def run(args) -> int:
     from ..errors import UsageError
     if args.messages < 1000:
         raise UsageError(f"--messages: at least 1000 for a p99, got {args.messages}")
     if not (args.rate > 0 and args.seconds > 0 and args.ticks > 0 and args.repeats > 0):
         raise UsageError("--rate, --seconds, --ticks and --repeats must be positive")
+    if args.build_pairs < 0:
+        raise UsageError(f"--build-pairs: 0 or more, got {args.build_pairs}")
     print(f"latency: {args.messages} arm states at {args.rate:g} Hz, two sessions over loopback TCP ...", flush=True)
     lat = latency(args.messages, args.rate)
     print(f"  p50 {lat['p50_ms']:.3f} ms  p99 {lat['p99_ms']:.3f} ms  max {lat['max_ms']:.3f} ms  "
@@ -224,6 +302,16 @@ def run(args) -> int:
     ov["realtime_100hz_pct_of_one_core"] = round(100 * 100 * max(t["us_per_msg"], 0) * 1e-6, 2)
     print(f"  recorder alone {ov['recorder_cpu_us_per_msg']:.1f} us CPU per message (decode + MCAP write); "
           f"a real-time 100 Hz build: {ov['realtime_100hz_pct_of_one_core']:.2f} % of a core (goal <= {GOAL_OVERHEAD_PCT:g} %)")
+    out = {"latency": lat, "recorder_throughput": thr, "recorder_overhead": ov}
+    if args.build_pairs > 0:
+        print(f"recorder overhead on real twin builds (scripted, seed 3): warm-up + {args.build_pairs} "
+              f"interleaved pairs ...", flush=True)
+        bo = build_overhead(args.build_pairs, log=lambda m: print(m, flush=True))
+        print(f"  accounted: {bo['accounted_overhead_pct']:.2f} % of the build's CPU (recorder "
+              f"{', '.join(f'{x:.3f}' for x in bo['recorder_cpu_s'])} s + delivery {bo['delivery_us_per_message']:.1f} "
+              f"us/msg; goal <= {GOAL_OVERHEAD_PCT:g} %); A/B {', '.join(f'{x:+.1f}' for x in bo['ab_cpu_overhead_pct'])} %"
+              f" (the build's own CPU varies by more than the goal)")
+        out["recorder_overhead_build"] = bo
     if args.json:
-        print(json.dumps({"latency": lat, "recorder_throughput": thr, "recorder_overhead": ov}))
+        print(json.dumps(out))
     return 0

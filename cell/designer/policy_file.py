@@ -70,6 +70,19 @@ def save_policy(folder, model: ActorCritic, card_extra: dict, aux: InverseDynami
     return card
 
 
+def record_training(folder, chunks: list, trained_through: dict):
+    """Rewrite the card's training record (every chunk, and how far the run has trained, which
+    may be past the exported weights' iteration) without touching the weights."""
+    folder = Path(folder)
+    card = read_card(folder)
+    card.setdefault("training", {})["chunks"] = chunks
+    card["training"]["trained_through"] = trained_through
+    tmp = folder / (CARD + ".tmp")
+    tmp.write_text(json.dumps(card, indent=1))
+    tmp.replace(folder / CARD)
+    return card
+
+
 def read_card(folder) -> dict:
     folder = Path(folder)
     if not folder.is_dir():

@@ -16,6 +16,7 @@ import collections
 import csv
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -395,11 +396,21 @@ class Trainer:
         self.fifo = [collections.deque(f) for f in s["fifo"]]
         self.rng.bit_generator.state = s["rng"]
         torch.set_rng_state(s["torch_rng"])
-        if s.get("env_rng") and self.venv:
-            self.venv.set_rng_states(s["env_rng"])
+        if self.venv:
+            if _rng_states_ok(s.get("env_rng"), self.venv.n_envs):
+                self.venv.set_rng_states(s["env_rng"])
+            else:  # written by a mid-iteration interrupt before the fix: re-seed, say so
+                print("train: checkpoint has no usable env RNG states; re-seeding the envs", file=sys.stderr)
+                self.venv.seed(2 * 10 ** 6 + self.iter)
         with np.load(path / "pmr.npz", allow_pickle=False) as d:
             self.store.load_state_dict(d)
         self.store.rng.bit_generator.state = s["store_rng"]
+
+
+def _rng_states_ok(states, n_envs: int) -> bool:
+    """One (env, world) pair of numpy bit-generator states per env."""
+    return (isinstance(states, list) and len(states) == n_envs
+            and all(isinstance(x, tuple) and len(x) == 2 and all(isinstance(d, dict) for d in x) for x in states))
 
 
 def _gap(state) -> float:

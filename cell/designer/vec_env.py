@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 
 import numpy as np
 
@@ -67,6 +68,8 @@ class EnvGroup:
 
 
 def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0):
+    # Ctrl-C reaches the whole process group; the parent decides when the workers stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma)
     while True:
         cmd, arg = conn.recv()

@@ -137,8 +137,9 @@ class TwinArm(Arm):
             if err > TRACK_TOL:
                 self.stop()
                 self.error = ErrorCode.TRACKING
-                raise DriverError(ErrorCode.TRACKING, f"{err:.3f} rad off at t={k * self.dt:.2f} s; "
-                                                      f"touching {self._contacts()}")
+                j = int(np.argmax(np.abs(q - qc)))
+                raise DriverError(ErrorCode.TRACKING, f"{err:.3f} rad off (joint {j + 1}) at t={k * self.dt:.2f} "
+                                                      f"of {trajectory.duration:.2f} s; touching {self._contacts()}")
         goal = trajectory.q[-1]
         self._command(goal, np.zeros(7))
         for _ in range(HOLD_STEPS):            # converge on the last sample
@@ -201,10 +202,13 @@ class TwinArm(Arm):
         self._settle()
 
     def _contacts(self) -> list:
-        """(robot link, other body) pairs in contact now, the held block left out."""
+        """What touches now: (robot link, other body) pairs, the held block left out, and
+        ("held", body) for what the held block touches (the table counts: it is a body too)."""
         held = self.world.blocks[self.held] if self.held is not None else None
-        return sorted({(c[3], c[2]) for c in self.p.getContactPoints(bodyA=self.body)
-                       if c[2] != held and c[8] < 0})
+        out = {(c[3], c[2]) for c in self.p.getContactPoints(bodyA=self.body) if c[2] != held and c[8] < 0}
+        if held is not None:
+            out |= {("held", c[2]) for c in self.p.getContactPoints(bodyA=held) if c[2] != self.body and c[8] < 0}
+        return sorted(out, key=str)
 
     def _block_between_fingers(self):
         for i, body in enumerate(self.world.blocks):

@@ -94,6 +94,15 @@ class XArmState(ArmState):
     gripper_counts: int = GRIP_OPEN
 
 
+def _gripper_reports_status(api) -> bool:
+    try:
+        code, version = api.get_gripper_version()
+        parts = tuple(int(x) for x in str(version).split("."))
+    except (TypeError, ValueError, AttributeError):
+        return False
+    return code == 0 and len(parts) == 3 and parts >= (3, 4, 3)
+
+
 def gripper_counts(width: float) -> int:
     return int(round(min(max(width, 0.0), GRIP_WIDTH) / GRIP_WIDTH * GRIP_MAX))
 
@@ -248,6 +257,7 @@ class XArmDriver(Arm):
         self.warning = WarningCode.NONE
         self.holding = False
         self.grip_counts = GRIP_OPEN
+        self.grip_status = False      # the gripper reports its motion (set at connect)
         self._alarm = threading.Event()       # the SDK's callbacks: error/warning changed, connection lost
         self._abort = threading.Event()       # stop() / estop() from another thread
         self._lock = threading.RLock()        # one command sequence at a time
@@ -372,6 +382,9 @@ class XArmDriver(Arm):
         code, pos = api.get_gripper_position()
         if code == 0 and pos is not None:
             self.grip_counts = int(pos)
+        # firmware >= 3.4.3 reports its motion (get_gripper_status: 0 reached, 1 moving, 2 stopped
+        # on an object); an older gripper (or none answering): fall back to watching the position
+        self.grip_status = _gripper_reports_status(api)
         self.error, self.error_detail = ErrorCode.OK, ""
 
     def _boundary_mm(self) -> list:
@@ -724,9 +737,10 @@ class XArmDriver(Arm):
         if code != 0:
             raise self._failure("set_gripper_position", code)
         t_end = time.monotonic() + GRIP_TIMEOUT
-        last, still, pos = None, 0, None
+        last, still, pos, polls, moved = None, 0, None, 0, False
         while time.monotonic() < t_end:
             time.sleep(0.05)
+            polls += 1
             self._check_alarm(0, None)
             code, p = api.get_gripper_position()
             if code != 0 or p is None:
@@ -734,6 +748,16 @@ class XArmDriver(Arm):
                     raise self._failure("get_gripper_position", -1)
                 continue
             pos = int(p)
+            if self.grip_status:
+                # The gripper's own verdict: a position that looks still for 0.15 s may only mean
+                # the gripper has not started yet, and lifting before the grasp closes drops the block.
+                code, st = api.get_gripper_status()
+                if code == 0:
+                    if st & 0x03 == 1:
+                        moved = True
+                    elif moved or abs(pos - target) <= 2 or polls >= 20:   # done once it moved (the SDK's rule)
+                        break
+                    continue
             if abs(pos - target) <= 2:
                 break
             still = still + 1 if last is not None and abs(pos - last) <= 1 else 0

@@ -7,6 +7,7 @@ optimisers, counters, curriculum, RNGs, the top of the PMR store) that is fit to
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from dataclasses import asdict, fields
@@ -95,7 +96,7 @@ def _resolve_resume(name) -> Path:
 def run(args) -> int:
     import torch
     from ..designer.ppg import ScalarLog, Trainer, TrainConfig
-    from ..designer.policy_file import load_policy, read_card, save_policy
+    from ..designer.policy_file import load_policy, read_card, record_training, save_policy
 
     if args.backend == "ray":
         try:
@@ -136,12 +137,13 @@ def run(args) -> int:
         except UsageError:
             card_chunks = []
     t0 = last_ck = time.time()
-    start_steps = trainer.env_steps
+    start_steps, first_iter = trainer.env_steps, trainer.iter
 
     def export_policy(evals):
         if not export:
             return
-        c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3))
+        c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3),
+                 iterations=[first_iter + 1, trainer.iter])
         save_policy(export, trainer.model, dict(
             name=export.name, low_level=cfg.low_level,
             recordings=trainer.recorded.files if trainer.recorded else [],
@@ -157,8 +159,13 @@ def run(args) -> int:
         if resume_point:
             trainer.save_checkpoint(resume_point, pmr_items=2000)
 
+    # Ctrl-C / SIGTERM stop at the next iteration boundary, so the checkpoint written on the way
+    # out is a consistent one (an interrupt inside a rollout would leave worker replies unread).
+    # A second Ctrl-C aborts at once and keeps the last periodic checkpoint untouched.
+    stop = _StopFlag()
+    clean = True
     try:
-        while trainer.env_steps < cfg.total_steps:
+        while trainer.env_steps < cfg.total_steps and not stop.set:
             stats = trainer.iteration()
             if cfg.eval_every and trainer.iter % cfg.eval_every == 0:
                 ev = trainer.evaluate()
@@ -177,14 +184,41 @@ def run(args) -> int:
             if args.max_minutes and time.time() - t0 > args.max_minutes * 60:
                 break
     except KeyboardInterrupt:
-        print("\ntrain: interrupted, writing a checkpoint", file=sys.stderr)
+        clean = False
+        print("\ntrain: aborted mid-iteration; the last periodic checkpoint is kept", file=sys.stderr)
     finally:
-        checkpoint()
+        stop.restore()
+        if clean:
+            checkpoint()
+            if export and (export / "policy.json").exists():   # this chunk in the card, exported or not
+                c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3),
+                         iterations=[first_iter + 1, trainer.iter])
+                record_training(export, card_chunks + [c], dict(
+                    iterations=trainer.iter, env_steps=trainer.env_steps,
+                    hours=round(trainer.train_seconds / 3600, 3), resume_point=str(resume_point or "")))
         trainer.close()
     done = trainer.env_steps - start_steps
     print(f"\ntrain: {done} env steps in {time.time() - t0:.0f} s "
           f"({done / max(time.time() - t0, 1e-9):.0f} env steps/s end to end); run {run_dir}")
     return 0
+
+
+class _StopFlag:
+    """First SIGINT/SIGTERM: finish the iteration, then stop. Second SIGINT: KeyboardInterrupt."""
+
+    def __init__(self):
+        self.set = False
+        self._old = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.set and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.set = True
+        print("\ntrain: stopping after this iteration (Ctrl-C again to abort)", file=sys.stderr, flush=True)
+
+    def restore(self):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 def _progress(trainer, cfg, stats, t0, start_steps):

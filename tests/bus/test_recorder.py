@@ -168,3 +168,17 @@ def test_replay_in_twin(tmp_path):
     res = replay_in_twin(read_recording(path))
     assert res["commands"] == 1
     assert res["max_divergence_cm"] < 0.1, res
+
+
+def test_recorder_accounts_its_own_cpu(tmp_path):
+    """`cell bench bus` reads Recorder.cpu_s for the overhead on a real build."""
+    import time as _time
+    from cell.messages import ArmState as _ArmState
+    from cell.recorder import Recorder as _Recorder
+    rec = _Recorder(path=tmp_path / "cpu.mcap", flush_s=3600)
+    t0 = _time.thread_time()
+    for i in range(2000):
+        rec._on_sample(_ArmState(t=float(i), q=[0.001 * i] * 7, qd=[0.0] * 7).encode(), "cell/cell0/arm/state")
+    spent = _time.thread_time() - t0
+    rec.close()
+    assert rec.count == 2000 and 0 < rec.cpu_s <= spent + 1e-3

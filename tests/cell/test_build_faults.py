@@ -11,6 +11,7 @@ import time
 import pytest
 
 from cell.bus import Bus
+from cell.emulator.testing import emulator  # noqa: F401  (fixture)
 from cell.messages import Instruction
 from cell.replay import read_recording
 
@@ -62,3 +63,25 @@ def test_killed_designer_ends_the_build_with_a_fault(tmp_path):
     # no arm command (trajectory) after the fault
     assert not [m for m in rec.messages if m.key.endswith("/trajectory") and m.t > killed_at[0] + 0.05]
     assert rec.initial_scene is not None
+
+
+@pytest.mark.slow
+def test_injected_controller_error_stops_a_hardware_build_with_one_line_and_exit_3(tmp_path, emulator):
+    """`cell build --arm xarm` through the real SDK against the emulator; C31 (a collision)
+    half a second into the first motion: the arm stops (no servo sample after it), exit 3, one
+    `cell:` line, and the recording holds the fault. bench/xarm_faults.py runs every fault kind."""
+    from cell.emulator.faults import parse_fault
+    from cell.scene import make_scene
+    emu = emulator(scene=make_scene([0.2, 0.2, 0.2], gap=0.3), faults=[parse_fault("C31@0.5")])
+    out = tmp_path / "hw.mcap"
+    build = cell("build", "--arm", "xarm", "--ip", emu.host, "--yes", "--blocks", "0.2,0.2,0.2", "--gap", 0.3,
+                 "--designer", "scripted", "--speed", 1.0, "--out", out, "--png", tmp_path / "b.png")
+    _, err = build.communicate(timeout=300)
+    assert build.returncode == 3, err
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("cell:")]
+    assert len(lines) == 1 and "C31" in lines[0] and "Traceback" not in err
+    fired = [t for t, text in emu.recording.events if text.startswith("fault C31")]
+    assert fired and not [t for t, _ in emu.recording.servo if t > fired[0] + 0.05]
+    fatal = [m.msg.text for m in read_recording(out).messages
+             if m.key.endswith("/log") and getattr(m.msg, "level", "") == "fatal"]
+    assert fatal and "C31" in fatal[0]

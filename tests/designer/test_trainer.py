@@ -93,3 +93,28 @@ def test_ray_backend_runs_rollouts(tmp_path):
         t.close()
         import ray
         ray.shutdown()
+
+
+def test_checkpoint_env_rng_states_are_checked_before_use():
+    """A checkpoint written by an interrupt inside a rollout held worker replies, not RNG states."""
+    from cell.designer.ppg import _rng_states_ok
+    good = [(np.random.default_rng(k).bit_generator.state, np.random.default_rng([k, 1]).bit_generator.state)
+            for k in range(3)]
+    assert _rng_states_ok(good, 3)
+    assert not _rng_states_ok(good, 4)
+    assert not _rng_states_ok([(np.zeros((9, 17)), 0.0, False, {}, None)] * 3, 3)
+    assert not _rng_states_ok(None, 3)
+
+
+def test_first_signal_stops_at_the_iteration_boundary_second_aborts():
+    import signal
+    from cell.verbs.train import _StopFlag
+    flag = _StopFlag()
+    try:
+        signal.raise_signal(signal.SIGTERM)
+        assert flag.set                                  # no exception: the loop ends by itself
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        flag.restore()
+    assert signal.getsignal(signal.SIGINT) is not flag._handle

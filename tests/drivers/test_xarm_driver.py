@@ -209,6 +209,23 @@ def test_gripper_holds_a_block_and_sets_the_payload(rig):
     assert not d.state().holding and emu.recording.settings["tcp_load"][0] == pytest.approx(payload_for(None)[0])
 
 
+def test_gripper_close_waits_for_the_grippers_own_status(rig, monkeypatch):
+    """A gripper whose fingers look still may not have finished: lifting then drags the block
+    (seen in emulated builds on a loaded host). The driver waits for the status register."""
+    d, emu = rig()
+    assert d.grip_status                                   # the emulated gripper reports firmware 3.4.3
+    c = emu.controller
+    tick, release = c._grip_tick, time.monotonic() + 0.6
+
+    def late():                                            # status "moving" until 0.6 s from now
+        if time.monotonic() > release:
+            tick()
+    monkeypatch.setattr(c, "_grip_tick", late)
+    t0 = time.monotonic()
+    d.gripper_close()
+    assert time.monotonic() - t0 >= 0.55 and not c.grip["active"]
+
+
 def test_execute_msg_plays_segments_publishes_state_and_stops_on_the_estop_event(rig):
     import threading
 
