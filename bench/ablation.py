@@ -41,22 +41,29 @@ def plot(seeds):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
-    table = ["| variant | seeds | env steps | eval N=3 (hard) | eval N=5 (hard) |", "|---|---|---|---|---|"]
+    table = ["| variant | seeds | env steps | eval N=3 (hard) | eval N=5 (hard) | training episodes N=3 | N=5 |",
+             "|---|---|---|---|---|---|---|"]
     for v in VARIANTS:
-        finals = {3: [], 5: []}
+        finals, train = {3: [], 5: []}, {3: [], 5: []}
         steps = 0
         for s in seeds:
-            r = [x for x in rows(f"ablation-{v}-s{s}") if x.get("eval_hard_3")]
+            every = rows(f"ablation-{v}-s{s}")
+            r = [x for x in every if x.get("eval_hard_3")]
             if not r:
                 continue
+            for n in (3, 5):      # success of the training episodes (hard gaps, restarts included), last 10 it.
+                last = [float(x[f"success_{n}"]) for x in every[-10:] if x.get(f"success_{n}")]
+                train[n].append(sum(last) / max(len(last), 1))
             steps = max(steps, int(float(r[-1]["env_steps"])))
             for ax, n in zip(axes, (3, 5)):
                 ax.plot([float(x["env_steps"]) / 1e6 for x in r], [float(x[f"eval_hard_{n}"]) for x in r],
                         label=f"{v} s{s}", color=f"C{list(VARIANTS).index(v)}", alpha=0.5 + 0.5 * (s == seeds[0]))
-                finals[n].append(float(r[-1][f"eval_hard_{n}"]))
+                finals[n].append(sum(float(x[f"eval_hard_{n}"]) for x in r[-3:]) / len(r[-3:]))
         if finals[3]:
             table.append(f"| {v} | {len(finals[3])} | {steps} | "
-                         + " | ".join(f"{sum(finals[n]) / len(finals[n]):.3f}" for n in (3, 5)) + " |")
+                         + " | ".join(f"{sum(finals[n]) / len(finals[n]):.3f} ({', '.join(f'{x:.2f}' for x in finals[n])})"
+                                      for n in (3, 5)) + " | "
+                         + " | ".join(f"{sum(train[n]) / len(train[n]):.3f}" for n in (3, 5)) + " |")
     for ax, n in zip(axes, (3, 5)):
         ax.set_title(f"N = {n}, hard gaps: evaluation success")
         ax.set_xlabel("env steps (millions)")
@@ -65,7 +72,8 @@ def plot(seeds):
     fig.tight_layout()
     fig.savefig(ROOT / "docs" / "ablation.png", dpi=90)
     (ROOT / "docs" / "ablation.md").write_text(
-        "# Ablation (bench/ablation.py)\n\nFinal evaluation success (argmax, no restarts, hard gap range), "
+        "# Ablation (bench/ablation.py)\n\nEvaluation success at the end of the budget (argmax, no restarts, "
+        "hard gap range; 32 episodes per N every 5 iterations, the mean of the last 3 evaluations), "
         "mean over seeds.\n\n" + "\n".join(table) + "\n\n![curves](ablation.png)\n")
     print("\n".join(table))
 

@@ -441,6 +441,18 @@ class ScalarLog:
             self.keys = list(row)
             with open(self.path, "w", newline="") as f:
                 csv.writer(f).writerow(self.keys)
+        elif any(k not in self.keys for k in row):
+            # a column that first appears later (the evaluations every eval_every iterations):
+            # widen the header and rewrite the rows so far, which keep blanks there
+            with open(self.path, newline="") as f:
+                old = list(csv.DictReader(f))
+            self.keys += [k for k in row if k not in self.keys]
+            tmp = self.path.with_suffix(".csv.tmp")
+            with open(tmp, "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(self.keys)
+                w.writerows([r.get(k, "") for k in self.keys] for r in old)
+            tmp.replace(self.path)
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([row.get(k, "") for k in self.keys])
         for k, v in row.items():

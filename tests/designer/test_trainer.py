@@ -118,3 +118,17 @@ def test_first_signal_stops_at_the_iteration_boundary_second_aborts():
     finally:
         flag.restore()
     assert signal.getsignal(signal.SIGINT) is not flag._handle
+
+
+def test_scalar_columns_that_appear_later_reach_the_csv(tmp_path):
+    """Evaluations arrive every eval_every iterations; their columns must not be dropped."""
+    import csv
+    from cell.designer.ppg import ScalarLog
+    log = ScalarLog(tmp_path)
+    log.write({"iteration": 1, "env_steps": 10, "success_3": 0.5})
+    log.write({"iteration": 2, "env_steps": 20, "success_3": 0.25, "eval_hard_3": 0.75})
+    log.write({"iteration": 3, "env_steps": 30, "success_3": 1.0})
+    rows = list(csv.DictReader(open(tmp_path / "scalars.csv")))
+    assert [r["eval_hard_3"] for r in rows] == ["", "0.75", ""]
+    assert [r["success_3"] for r in rows] == ["0.5", "0.25", "1.0"]
+    assert ScalarLog(tmp_path).keys[-1] == "eval_hard_3"          # a resumed run keeps the header
