@@ -16,6 +16,7 @@ class BuildResult:
     recording: str | None
     render: object = None          # rgb array of the finished build
     recorder_cpu_s: float | None = None   # CPU the recorder itself spent (cell bench bus)
+    recorded_messages: int = 0             # messages the recorder wrote
 
     @property
     def verified(self) -> bool:
@@ -119,7 +120,8 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             from .sim_twin.world import Camera
             v = scene.valley_y
             render = twin.world.render(Camera(eye=(2.1, v - 0.6, 0.75), target=(1.3, v, 0.15)))[0]
-        return BuildResult(report, str(rec.path) if rec else None, render, rec.cpu_s if rec else None)
+        return BuildResult(report, str(rec.path) if rec else None, render, rec.cpu_s if rec else None,
+                           rec.count if rec else 0)
     finally:
         if hw is not None:
             hw.close()

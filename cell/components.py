@@ -199,7 +199,7 @@ class TwinService:
                     raise Fault("twin: e-stop during execution; the arm stopped")
                 if not res.ok:    # the twin was restored: the step is a no-op
                     return Status(stage="execute_failed", step=traj.step, elapsed=time.monotonic() - t0,
-                                  detail=f"{res.phase}: {res.error.name if res.error else ''} {res.detail}")
+                                  detail=res.why)
             return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
 
     def _execute_hw(self, traj: TrajectoryMsg) -> Status:
@@ -236,7 +236,7 @@ class TwinService:
             arm.on_step = on_step
             arm.restore(snap)
             arm.discard(snap)
-        return None if res.ok else f"{res.phase}: {res.error.name if res.error else ''} {res.detail}".strip()
+        return None if res.ok else res.why
 
     def start_video(self, path: str, fps: float = 10.0):
         """Render the build from a twin camera into an MP4 (every 1/fps s of twin time)."""

@@ -206,7 +206,6 @@ def _real_build(record: bool, out: str):
     from ..build import run_build
     from ..errors import Fault
     from ..paths import DEFAULT_TELEPORT_POLICY
-    from ..replay import read_recording
     from ..tasks import HEADLINE, TaskConfig, task_from_seed
     scene = task_from_seed(3, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]))
     c0, w0 = time.process_time(), time.perf_counter()
@@ -215,8 +214,7 @@ def _real_build(record: bool, out: str):
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     if not r.verified:
         raise Fault("bench bus: the seed-3 build did not verify; the comparison needs the same build both ways")
-    msgs = len(read_recording(out).messages) if record else 0
-    return cpu, wall, r.recorder_cpu_s or 0.0, msgs
+    return cpu, wall, r.recorder_cpu_s or 0.0, r.recorded_messages
 
 
 def delivery_cost(n: int = 20000, rounds: int = 5) -> float:

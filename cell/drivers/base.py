@@ -109,6 +109,24 @@ class ExecResult:
     restored: bool = False              # the arm (twin) was put back as it was before
     info: dict = field(default_factory=dict)
 
+    @property
+    def why(self) -> str:
+        """One line: the phase, the error code, the detail."""
+        return f"{self.phase}: {self.error.name if self.error else ''} {self.detail}".strip()
+
+
+def run_segment(arm: Arm, seg) -> None:
+    """One phase of a pick-and-place: its motion, then its gripper action (a close that
+    holds nothing is GRASP_FAILED)."""
+    if seg.trajectory is not None:
+        arm.execute(seg.trajectory)
+    if seg.gripper == "close":
+        arm.gripper_close()
+        if not arm.state().holding:
+            raise DriverError(ErrorCode.GRASP_FAILED, "the gripper closed on nothing")
+    elif seg.gripper == "open":
+        arm.gripper_open()
+
 
 def execute_plan(arm: Arm, plan) -> ExecResult:
     """Play a PlanResult's segments in order. A plan that failed to plan is not sent. On a
@@ -120,14 +138,7 @@ def execute_plan(arm: Arm, plan) -> ExecResult:
     try:
         for seg in plan.segments:
             phase = seg.name
-            if seg.trajectory is not None:
-                arm.execute(seg.trajectory)
-            if seg.gripper == "close":
-                arm.gripper_close()
-                if not arm.state().holding:
-                    raise DriverError(ErrorCode.GRASP_FAILED, "the gripper closed on nothing")
-            elif seg.gripper == "open":
-                arm.gripper_open()
+            run_segment(arm, seg)
         return ExecResult(True)
     except DriverError as e:
         restored = False

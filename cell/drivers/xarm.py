@@ -38,7 +38,7 @@ from ..planner.robot import Limits
 from ..planner.timing import Trajectory, limit_violation, time_path
 from ..scene import BLOCK_HALF_W, L, ROBOT_BASE
 from . import errors_xarm
-from .base import Arm, ArmState, DriverError, ErrorCode, WarningCode
+from .base import Arm, ArmState, DriverError, ErrorCode, WarningCode, run_segment
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +146,7 @@ def segments_of(msg, limits: Limits | None = None) -> list:
     """The phases of a TrajectoryMsg as `Segment`s (cell.planner.pick_place): its `segments`
     slices when it has them, else one motion; velocities from the message or, if it carries
     none, from the samples."""
-    from ..planner.pick_place import Segment
+    from ..planner.service import msg_to_segments
     if getattr(msg, "mode", "motion") != "motion":
         raise XArmError(ErrorCode.BAD_TRAJECTORY, f"mode {msg.mode!r}: the real arm only runs motion")
     if not getattr(msg, "ok", True):
@@ -155,14 +155,8 @@ def segments_of(msg, limits: Limits | None = None) -> list:
     if len(getattr(msg, "qd", []) or []) != len(msg.t) or len(getattr(msg, "qdd", []) or []) != len(msg.t):
         whole = trajectory_from_samples(msg.t, msg.q, limits)
     segs = getattr(msg, "segments", None) or [["motion", 0, len(msg.t) - 1, ""]]
-    t, q = np.asarray(msg.t, float), np.asarray(msg.q, float)
-    qd = whole.qd if whole is not None else np.asarray(msg.qd, float)
-    qdd = whole.qdd if whole is not None else np.asarray(msg.qdd, float)
-    out = []
-    for name, a, b, grip in segs:
-        tr = Trajectory(t[a:b + 1] - t[a], q[a:b + 1], qd[a:b + 1], qdd[a:b + 1]) if a >= 0 else None
-        out.append(Segment(name, tr, grip or None))
-    return out
+    return msg_to_segments(msg, whole.qd if whole is not None else None,
+                           whole.qdd if whole is not None else None, segs)
 
 
 def play(arm, segments, stop=None) -> None:
@@ -182,14 +176,7 @@ def play(arm, segments, stop=None) -> None:
     try:
         for seg in segments:
             try:
-                if seg.trajectory is not None:
-                    arm.execute(seg.trajectory)
-                if seg.gripper == "close":
-                    arm.gripper_close()
-                    if not arm.state().holding:
-                        raise XArmError(ErrorCode.GRASP_FAILED, "the gripper closed on nothing")
-                elif seg.gripper == "open":
-                    arm.gripper_open()
+                run_segment(arm, seg)
             except DriverError as e:
                 detail = f"{seg.name}: {e.detail or e}"
                 if isinstance(e, XArmError):

@@ -34,11 +34,14 @@ def plan_to_msg(plan: PlanResult, step: int, planning_s: float) -> TrajectoryMsg
     return TrajectoryMsg(t=t, q=q, qd=qd, qdd=qdd, rate=rate, step=step, segments=segs, planning_s=planning_s)
 
 
-def msg_to_segments(msg: TrajectoryMsg) -> list:
+def msg_to_segments(msg: TrajectoryMsg, qd=None, qdd=None, segments=None) -> list:
+    """The message's named slices as Segments; `qd`/`qdd`/`segments` replace the message's own
+    (a driver that derived velocities from the samples, or one motion for the whole message)."""
     t, q = np.asarray(msg.t, float), np.asarray(msg.q, float)
-    qd, qdd = np.asarray(msg.qd, float), np.asarray(msg.qdd, float)
+    qd = np.asarray(msg.qd if qd is None else qd, float)
+    qdd = np.asarray(msg.qdd if qdd is None else qdd, float)
     out = []
-    for name, a, b, grip in msg.segments:
+    for name, a, b, grip in (msg.segments if segments is None else segments):
         tr = None
         if a >= 0:
             tr = Trajectory(t[a:b + 1] - t[a], q[a:b + 1], qd[a:b + 1], qdd[a:b + 1])

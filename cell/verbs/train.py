@@ -139,18 +139,20 @@ def run(args) -> int:
     t0 = last_ck = time.time()
     start_steps, first_iter = trainer.env_steps, trainer.iter
 
+    def this_chunk():
+        return dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3),
+                    iterations=[first_iter + 1, trainer.iter])
+
     def export_policy(evals):
         if not export:
             return
-        c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3),
-                 iterations=[first_iter + 1, trainer.iter])
         save_policy(export, trainer.model, dict(
             name=export.name, low_level=cfg.low_level,
             recordings=trainer.recorded.files if trainer.recorded else [],
             init=args.init,
             training=dict(env_steps=trainer.env_steps, hours=round(trainer.train_seconds / 3600, 3),
                           iterations=trainer.iter, run=str(run_dir.name), config=asdict(cfg),
-                          chunks=card_chunks + [c]),
+                          chunks=card_chunks + [this_chunk()]),
             evaluation=dict(during_training=evals, protocol="argmax, no restarts, hard gap range per N")),
             aux=trainer.aux)
 
@@ -191,9 +193,7 @@ def run(args) -> int:
         if clean:
             checkpoint()
             if export and (export / "policy.json").exists():   # this chunk in the card, exported or not
-                c = dict(chunk, end_steps=trainer.env_steps, hours=round((time.time() - t0) / 3600, 3),
-                         iterations=[first_iter + 1, trainer.iter])
-                record_training(export, card_chunks + [c], dict(
+                record_training(export, card_chunks + [this_chunk()], dict(
                     iterations=trainer.iter, env_steps=trainer.env_steps,
                     hours=round(trainer.train_seconds / 3600, 3), resume_point=str(resume_point or "")))
         trainer.close()

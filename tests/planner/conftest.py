@@ -1,6 +1,4 @@
 """Shared planning fixtures: one planning world per test module (building one takes ~0.1 s)."""
-import math
-
 import pytest
 
 from cell.scene import make_scene
@@ -11,5 +9,3 @@ def simple_scene():
     """Three standard blocks in their slots, a 0.6 m gap centred at y = 0.6."""
     return make_scene([0.2, 0.2, 0.2], gap=0.6, valley_y=0.6)
 
-
-PIER = (0, (1.3, 0.6, 0.1), (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)))  # standing in the valley

@@ -11,7 +11,7 @@ from cell.planner.failures import Failure
 from cell.planner.pick_place import PHASES, Instruction
 from cell.planner.timing import limit_violation
 
-from conftest import PIER
+PIER = (0, (1.3, 0.6, 0.1), (math.sin(math.pi / 4), 0.0, 0.0, math.cos(math.pi / 4)))  # standing in the valley
 
 
 def _errors(pos, quat, target):
