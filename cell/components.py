@@ -51,13 +51,16 @@ class DesignerService:
             from .designer.search import Search
             self.search = Search(self.designer.model, k=search_k, budget_s=search_budget, seed=seed,
                                  feasible=feasible)
-        self._queue = []
+        self._loop = None
         bus.serve(RPC_DESIGN, self.design)
         bus.declare_alive("designer")
 
     def close(self):
         if self.search is not None:
             self.search.close()
+
+    def _log(self, level: str, text: str):
+        self.bus.publish("log", LogMsg(level=level, text=text, source="designer"))
 
     def design(self, msg: SceneMsg) -> Instruction:
         scene = msg.to_scene()
@@ -66,17 +69,20 @@ class DesignerService:
             check_confidence(scene)
         step = int(scene.meta.get("step", 0))
         if self.scripted:
-            from .designer import scripted
-            if step == 0:
-                self._queue = scripted.plan(scene)
-                if not self._queue:
-                    self.bus.publish("log", LogMsg(level="warning", text=scripted.explain_infeasible(scene),
-                                                   source="designer"))
-            p = self._queue.pop(0) if self._queue else None
+            from .designer.scripted import ClosedLoop
+            if step == 0 or self._loop is None:
+                self._loop = ClosedLoop(scene)
+            p, note = self._loop.next(scene)
+            if note:   # the recording marks every step that departs from the step-0 plan
+                level = "warning" if p is None else "info"
+                self._log(level, f"re-design at step {step}: {note}")
             return instruction_of(p, scene, step, "scripted")
         if self.search is not None:
             from .designer.env import decode
-            a, _ = self.search.step(scene, step)
+            a, info = self.search.step(scene, step)
+            if step and info.get("replanned"):
+                self._log("info", f"re-design at step {step}: the scene is not the one predicted, "
+                                  f"searched afresh ({info.get('sims', 0)} simulations)")
             return instruction_of(decode(a), scene, step, f"search-k{self.search.k}")
         return instruction_of(self.designer.propose(scene), scene, step, "policy")
 

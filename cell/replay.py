@@ -186,7 +186,8 @@ def timeline(rec: Recording) -> list:
             text = f"step {m.step}: {'success' if m.success else 'no bridge'}"
         elif isinstance(m, EStop):
             text = m.reason
-        elif isinstance(m, LogMsg) and m.level.lower() in ("warning", "warn", "error", "fatal"):
+        elif isinstance(m, LogMsg) and (m.level.lower() in ("warning", "warn", "error", "fatal")
+                                        or m.source == "designer"):   # its re-designs, at any level
             text = f"{m.level}: {m.text}" + (f" [{m.source}]" if m.source else "")
         if text is not None:
             out.append((round(r.t - t0, 3), m.KIND, text))

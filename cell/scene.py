@@ -208,6 +208,16 @@ class Scene:
         return Scene.from_dict(self.to_dict())
 
 
+RAY_SPACING = 0.02            # the success test's rays across the valley (FACTS §1.5)
+
+
+def skyline_ray_ys(lo: float, hi: float) -> np.ndarray:
+    """y of the success test's vertical rays between cliff faces lo and hi: round(d / 2 cm) of
+    them, evenly spaced, the end ones 1 mm onto the cliff tops."""
+    n = max(1, int(round((hi - lo) / RAY_SPACING)))
+    return np.linspace(lo - 0.001, hi + 0.001, n)
+
+
 def make_scene(lengths, gap, valley_y=0.6, marker_base=10) -> Scene:
     """Blocks in their initial slots, cliffs symmetric about valley_y (marker ids: cliffs 0/1,
     blocks marker_base + i)."""

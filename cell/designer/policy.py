@@ -240,7 +240,11 @@ class ActorCritic(nn.Module):
 
     # public API ----------------------------------------------------------------------------
     def dist(self, obs) -> ActionDist:
-        feats, valid = self(obs)
+        return self.dist_of(*self(obs))
+
+    def dist_of(self, feats: torch.Tensor, valid: torch.Tensor) -> ActionDist:
+        """The distribution from features already computed (the auxiliary phase reuses the
+        value loss's forward pass for the clone KL instead of encoding the batch twice)."""
         return ActionDist(self._id_logits(feats, valid), self._pose_logits(feats))
 
     def value(self, obs) -> torch.Tensor:
@@ -281,15 +285,17 @@ class ActorCritic(nn.Module):
         entropy = _entropy(id_logits) + _entropy(pose_logits).sum(-1) * moves
         return logp, entropy, self._value(feats, valid)
 
-    def kl(self, old, obs) -> torch.Tensor:
+    def kl(self, old, new) -> torch.Tensor:
         """KL(old || new) per sample (B,), FACTS §3:
         KL over ID + sum over non-no-op IDs of p_old(ID) * sum_dims KL(pose of that token).
 
         `old` is (id_logp (B, T+1), pose_logp (B, T, 3, n_bins)) as from ActionDist.tensors(),
-        or an ActionDist (detached here).
+        or an ActionDist (detached here); `new` is observations, or the current ActionDist
+        (from dist_of) when the features are already at hand.
         """
         old_id, old_pose = old.tensors() if isinstance(old, ActionDist) else old
-        new = self.dist(obs)
+        if not isinstance(new, ActionDist):
+            new = self.dist(new)
         p_old = old_id.exp()
         kl_id = (p_old * (old_id - new.id_logp)).sum(-1)
         kl_pose = (old_pose.exp() * (old_pose - new.pose_logp)).sum((-1, -2))   # (B, T)

@@ -143,7 +143,9 @@ class Trainer:
             self.venv = None
 
     def _values(self, obs) -> np.ndarray:
-        with torch.no_grad():
+        # inference_mode: these values only become numpy (priorities, bootstraps); ~20 % faster
+        # than no_grad for the PMR recompute over the whole store every iteration
+        with torch.inference_mode():
             return self.model.value(torch.as_tensor(obs, device=self.device)).cpu().numpy()
 
     def _aux_error(self, obs, next_obs, actions, oor) -> np.ndarray:
@@ -163,9 +165,13 @@ class Trainer:
         roll = self.rollout()
         t_roll = time.perf_counter() - t_start
         adv, ret = self.gae(roll)
+        clock = time.perf_counter()
         stats = self.policy_phase(roll, adv)
+        t_pi, clock = time.perf_counter() - clock, time.perf_counter()
         stats.update(self.aux_phase(roll, ret))
+        t_aux, clock = time.perf_counter() - clock, time.perf_counter()
         stats.update(self.pmr_hook(roll))
+        t_pmr = time.perf_counter() - clock
         if cfg.curriculum and not cfg.hard_only:
             self.update_curriculum()
         self.iter += 1
@@ -173,6 +179,7 @@ class Trainer:
         dt = time.perf_counter() - t_start
         self.train_seconds += dt
         stats.update(iteration=self.iter, env_steps=self.env_steps, seconds=dt, rollout_seconds=t_roll,
+                     policy_seconds=t_pi, aux_seconds=t_aux, pmr_seconds=t_pmr,
                      steps_per_s=cfg.batch / dt, rollout_steps_per_s=cfg.batch / max(t_roll, 1e-9),
                      **{f"hard_ratio_{n}": r for n, r in self.hard_ratio.items()})
         return stats
@@ -294,7 +301,7 @@ class Trainer:
                 feats, valid = self.model(obs[mb])
                 v = self.model._value(feats, valid)
                 v_loss = F.mse_loss(v, ret[mb])
-                kl = self.model.kl((old_id[mb], old_pose[mb]), obs[mb]).mean()
+                kl = self.model.kl((old_id[mb], old_pose[mb]), self.model.dist_of(feats, valid)).mean()
                 loss = cfg.vf_coef * v_loss + cfg.clone_coef * kl
                 if cfg.aux_coef > 0:
                     f1, _ = self.model(nobs[mb])
@@ -384,7 +391,7 @@ class Trainer:
 
     def load_checkpoint(self, path: Path):
         path = Path(path)
-        s = torch.load(path / "trainer.pt", weights_only=False)
+        s = torch.load(path / "trainer.pt", weights_only=False, map_location=self.device)
         self.model.load_state_dict(s["model"])
         self.aux.load_state_dict(s["aux"])
         self.opt_pi.load_state_dict(s["opt_pi"])

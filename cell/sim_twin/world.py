@@ -26,7 +26,7 @@ p = quiet_import("pybullet")
 import pybullet_data  # noqa: E402
 
 from ..scene import (BLOCK_HALF_W, CLIFF_HALF, CLIFF_X, CLIFF_HEIGHT, ROBOT_BASE, SLOTS, SLOT_Z,
-                     Block, Cliff, Scene)
+                     Block, Cliff, Scene, skyline_ray_ys)
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 XARM7_URDF = os.path.join(ASSETS, "xarm7.urdf")
@@ -39,7 +39,6 @@ LINEAR_DAMPING = 0.005
 RESTITUTION = (0.35, 0.65)
 DECK_Z = CLIFF_HEIGHT + 2 * BLOCK_HALF_W              # success threshold 0.25 m
 RAY_HIT_MIN_Z = DECK_Z - 0.01                         # a ray counts above 0.24 m
-RAY_SPACING = 0.02
 SKYLINE_LEN = 38                                      # round(0.75 / 0.02)
 STATE_BLOCK = 15                                      # length, pos3, quat4, lin3, ang3, restitution
 
@@ -295,9 +294,7 @@ class World:
         return lo, hi
 
     def ray_ys(self) -> np.ndarray:
-        lo, hi = self.faces()
-        n = max(1, int(round((hi - lo) / RAY_SPACING)))
-        return np.linspace(lo - 0.001, hi + 0.001, n)
+        return skyline_ray_ys(*self.faces())
 
     def skyline(self):
         """(heights, counts): ray hit heights across the valley and whether each ray hit a

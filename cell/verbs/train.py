@@ -38,7 +38,10 @@ def add_args(p):
     p.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds")
     p.add_argument("--eval-every", type=int, default=10, help="iterations (0: never)")
     p.add_argument("--eval-episodes", type=int, default=64, help="per N")
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--device", default=None, help="cpu (default) or cuda; on --resume, overrides the run's")
+    p.add_argument("--threads", type=int, default=None,
+                   help="learner torch threads (default: torch's choice, all cores); 1 keeps the learner "
+                        "steady when other work shares the cores; on --resume, overrides the run's")
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--address", help="Ray cluster address (with --backend ray)")
     p.add_argument("--init", help="start from this policy folder (fine-tuning)")
@@ -67,10 +70,7 @@ def _config_from_args(args):
         raise UsageError("--steps-per-iter: must be a positive multiple of 30 (the horizon)")
     if args.envs < 1 or args.minibatch < 1 or args.steps <= 0:
         raise UsageError("--envs, --minibatch and --steps must be positive")
-    if args.device.startswith("cuda"):
-        import torch
-        if not torch.cuda.is_available():
-            raise UsageError("--device cuda: no CUDA device is available here")
+    _check_runtime(args)
     try:
         pcfg = PolicyConfig(width=args.width, heads=args.heads, block=args.block)
     except ValueError as e:
@@ -82,7 +82,20 @@ def _config_from_args(args):
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
-                       eval_episodes=args.eval_episodes, device=args.device, policy=pcfg.to_dict())
+                       eval_episodes=args.eval_episodes, device=args.device or "cpu",
+                       threads=args.threads or 0, policy=pcfg.to_dict())
+
+
+def _check_runtime(args):
+    """--device and --threads: how the learner runs, not what it learns (resume may change them)."""
+    if args.threads is not None and args.threads < 0:
+        raise UsageError(f"--threads: 0 (torch's choice) or a positive count, got {args.threads}")
+    if args.device and args.device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda: no CUDA device is available here")
+    elif args.device not in (None, "cpu"):
+        raise UsageError(f"--device: cpu or cuda, got {args.device}")
 
 
 def _resolve_resume(name) -> Path:
@@ -106,11 +119,16 @@ def run(args) -> int:
     init = None
     if args.resume:
         ck = _resolve_resume(args.resume)
-        saved = torch.load(ck / "trainer.pt", weights_only=False)
+        saved = torch.load(ck / "trainer.pt", weights_only=False, map_location="cpu")
         cfg = TrainConfig(**{f.name: saved["cfg"][f.name] for f in fields(TrainConfig) if f.name in saved["cfg"]})
         cfg.n_choices = tuple(cfg.n_choices)
         if args.steps != 2e7:
             cfg.total_steps = int(args.steps)
+        _check_runtime(args)
+        if args.device:
+            cfg.device = args.device
+        if args.threads is not None:
+            cfg.threads = args.threads
         run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
     else:
         cfg = _config_from_args(args)

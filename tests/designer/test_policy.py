@@ -209,6 +209,29 @@ def test_kl_accepts_actiondist():
     torch.testing.assert_close(ac.kl(d, obs), ac.kl(d.tensors(), obs))
 
 
+def test_kl_from_shared_features_matches_kl_from_obs_in_value_and_gradient():
+    # the auxiliary phase reuses the value loss's forward pass for the clone KL
+    ac = ActorCritic()
+    perturbed(ac, 0.1, seed=3)
+    obs = random_obs(64, seed=5)
+    old = ac.dist(obs).tensors()
+    perturbed(ac, 0.05, seed=9)
+
+    def grads(kl_fn):
+        ac.zero_grad()
+        kl = kl_fn()
+        kl.mean().backward()
+        return kl.detach(), [p.grad.clone() for p in ac.parameters() if p.grad is not None]
+
+    kl_a, g_a = grads(lambda: ac.kl(old, obs))
+    kl_b, g_b = grads(lambda: ac.kl(old, ac.dist_of(*ac(obs))))
+    assert kl_a.mean() > 1e-4
+    torch.testing.assert_close(kl_a, kl_b)
+    assert len(g_a) == len(g_b)
+    for a, b in zip(g_a, g_b):
+        torch.testing.assert_close(a, b)
+
+
 def _aux_batch(n, seed, noop_frac=0.2):
     g = torch.Generator().manual_seed(seed)
     obs_t, obs_t1 = random_obs(n, seed), random_obs(n, seed + 100)

@@ -132,3 +132,22 @@ def test_scalar_columns_that_appear_later_reach_the_csv(tmp_path):
     assert [r["eval_hard_3"] for r in rows] == ["", "0.75", ""]
     assert [r["success_3"] for r in rows] == ["0.5", "0.25", "1.0"]
     assert ScalarLog(tmp_path).keys[-1] == "eval_hard_3"          # a resumed run keeps the header
+
+
+def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, capsys):
+    run = tmp_path / "r"
+    common = ["--steps", "120", "--quiet", "--eval-every", "0"]
+    assert main(["train", "--run", str(run), "--envs", "4", "--workers", "2", "--steps-per-iter", "30",
+                 "--minibatch", "60", *common]) == 0
+    first = json.loads((run / "config.json").read_text())
+    assert first["threads"] == 0 and first["device"] == "cpu"
+    assert main(["train", "--resume", str(run), "--threads", "1", "--steps", "240", "--quiet"]) == 0
+    second = json.loads((run / "config.json").read_text())
+    assert second["threads"] == 1
+    assert {k: v for k, v in second.items() if k not in ("threads", "total_steps")} == \
+        {k: v for k, v in first.items() if k not in ("threads", "total_steps")}
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--threads", "-1", "--quiet"]) == 2
+    assert main(["train", "--run", str(tmp_path / "x"), "--device", "tpu", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("cell: error: --") for line in err)

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from cell.scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, make_scene
-from cell.sim_twin.world import (DECK_Z, FAST, RAY_HIT_MIN_Z, RAY_SPACING, REFERENCE, SKYLINE_LEN,
+from cell.scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, RAY_SPACING, make_scene
+from cell.sim_twin.world import (DECK_Z, FAST, RAY_HIT_MIN_Z, REFERENCE, SKYLINE_LEN,
                                  World, scene_from_state)
 
 S45 = math.sqrt(0.5)
