@@ -242,9 +242,9 @@ class ClosedLoop:
             now = min(_ray_clearance(prev_end, start, rays),
                       _ray_clearance(end, nxt, rays) if nxt is not None else np.inf)
             p, ln = self.plan[k], self.lengths[self.plan[k].index]
-            if self.attempts[k] >= MAX_ATTEMPTS or any(
+            if self.attempts[k] >= MAX_ATTEMPTS or any(     # no tries left, or covered (the ray hits the cover)
                     placed[j] and self._rests_on(self.plan[j], self.issued[k] or p) for j in range(k + 1, len(self.plan))):
-                return None, ""
+                continue
             lo_y = prev_end + self.gap + ln / 2
             hi_y = (nxt - self.gap - ln / 2) if nxt is not None else lo_y + FOLLOW_MAX
             best = None
@@ -255,8 +255,8 @@ class ClosedLoop:
                         _ray_clearance(y + ln / 2, nxt, rays) if nxt is not None else np.inf)
                 if c > now and (best is None or c > best[0]):
                     best = (c, float(y))
-            if best is None:
-                return None, ""
+            if best is None:        # no room between its neighbours
+                continue
             self.attempts[k] += 1
             t = Placement(p.index, best[1], p.z, p.theta)
             self.issued[k] = t
