@@ -168,3 +168,39 @@ def test_a_ray_in_a_joint_left_by_creep_gets_that_deck_laid_again():
     assert p is not None and p.index == last.index and "laid again" in note
     start = p.y - s.blocks[p.index].length / 2
     assert scripted._ray_clearance(end, start, rays) > 0 and start - end >= scripted.JOINT_GAP - 1e-9
+
+
+class _Bus:
+    """Just what DesignerService touches of cell.bus.Bus: serve, declare_alive, publish."""
+
+    def __init__(self):
+        self.logs = []
+
+    def serve(self, *_):
+        pass
+
+    def declare_alive(self, *_):
+        pass
+
+    def publish(self, key, msg):
+        if key == "log":
+            self.logs.append(msg)
+
+
+def test_the_designer_service_re_designs_from_each_scan_and_logs_the_departures(scene):
+    from cell.components import DesignerService
+    from cell.messages import SceneMsg
+    bus = _Bus()
+    service = DesignerService(bus, scripted=True)
+    plan = scripted.plan(scene)
+    for step in range(len(plan)):
+        scene.meta["step"] = step
+        ins = service.design(SceneMsg.of(scene, stage="design", source="twin"))
+        assert not ins.done and ins.index == plan[step].index and ins.source == "scripted"
+        p = next(q for q in plan if q.index == ins.index)
+        put(scene, p, dy=0.004 if step == 1 else 0.0)     # the first deck lands 4 mm along the gap
+    redesigns = [m.text for m in bus.logs if m.source == "designer"]
+    assert redesigns and all(t.startswith("re-design at step") for t in redesigns)
+    assert any("laid against its neighbour" in t for t in redesigns)
+    scene.meta["step"] = len(plan)
+    assert service.design(SceneMsg.of(scene, stage="design", source="twin")).done
