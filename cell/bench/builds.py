@@ -33,11 +33,17 @@ def run(args) -> int:
         r = run_build(scene, policy=args.policy or str(DEFAULT_TELEPORT_POLICY), low_level=args.low_level,
                       designer=args.designer, display=None, record=False, seed=k, search=args.search,
                       scan="ground_truth" if args.ground_truth else "perception")
+        missed = None
+        if not r.verified and r.report.final_scene is not None:   # why not: rays that found no deck
+            from ..controller import verify
+            from ..sim_twin.world import RAY_HIT_MIN_Z
+            missed = sum(h < RAY_HIT_MIN_Z for h in verify(r.report.final_scene).skyline)
         rows.append(dict(task=k, verified=r.verified, seconds=time.perf_counter() - t0, moves=r.report.moves,
-                         failed_plans=r.report.plan_failures, fault=r.report.fault))
+                         failed_plans=r.report.plan_failures, rays_missed=missed, fault=r.report.fault))
         if not args.json:
+            why = f", {missed} rays without a deck above them" if missed else ""
             print(f"task {k}: {'verified' if r.verified else 'not verified'} in {rows[-1]['seconds']:.1f} s, "
-                  f"{r.report.moves} moves, {r.report.plan_failures} failed plans", flush=True)
+                  f"{r.report.moves} moves, {r.report.plan_failures} failed plans{why}", flush=True)
     ok = sum(r["verified"] for r in rows)
     secs = [r["seconds"] for r in rows]
     out = dict(designer=args.designer, low_level=args.low_level, search=args.search, episodes=len(rows),
