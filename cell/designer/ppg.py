@@ -143,8 +143,8 @@ class Trainer:
             self.venv = None
 
     def _values(self, obs) -> np.ndarray:
-        # inference_mode: these values only become numpy (priorities, bootstraps); ~20 % faster
-        # than no_grad for the PMR recompute over the whole store every iteration
+        # inference_mode: these values only become numpy (priorities, bootstraps); no autograd
+        # bookkeeping at all (1-5 % faster than no_grad here, bench/learner.py)
         with torch.inference_mode():
             return self.model.value(torch.as_tensor(obs, device=self.device)).cpu().numpy()
 
