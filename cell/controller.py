@@ -47,6 +47,7 @@ class Report:
     stages: list = field(default_factory=list)      # (stage, step, seconds)
     elapsed: float = 0.0
     final_scene: Scene | None = None
+    final_verdict: Verdict | None = None           # the verifier's last word on final_scene
 
 
 def verify(scene: Scene) -> Verdict:
@@ -151,7 +152,7 @@ class Controller:
                 verdict = verify(scene)
                 verdict.step = step
                 self.bus.publish(VERDICT, verdict)
-                rep.final_scene = scene
+                rep.final_scene, rep.final_verdict = scene, verdict
                 if verdict.success:
                     rep.verified = True
                     self._enter(Stage.DONE, step, t0, "bridge verified")

@@ -34,10 +34,9 @@ def run(args) -> int:
                       designer=args.designer, display=None, record=False, seed=k, search=args.search,
                       scan="ground_truth" if args.ground_truth else "perception")
         missed = None
-        if not r.verified and r.report.final_scene is not None:   # why not: rays that found no deck
-            from ..controller import verify
+        if not r.verified and r.report.final_verdict is not None:   # why not: rays that found no deck
             from ..sim_twin.world import RAY_HIT_MIN_Z
-            missed = sum(h < RAY_HIT_MIN_Z for h in verify(r.report.final_scene).skyline)
+            missed = sum(h < RAY_HIT_MIN_Z for h in r.report.final_verdict.skyline)
         rows.append(dict(task=k, verified=r.verified, seconds=time.perf_counter() - t0, moves=r.report.moves,
                          failed_plans=r.report.plan_failures, rays_missed=missed, fault=r.report.fault))
         if not args.json:

@@ -122,7 +122,10 @@ def plan(scene: Scene, joint_gap: float | None = None) -> list:
     layout fits. The gap a gripper needs between two decks on a pier is a hole in the deck:
     a spare block laid across it closes it (the shortest spare first). joint_gap=0 lays the
     decks end to end (teleport: no gripper to make room for)."""
-    lay = layout(scene, joint_gap)
+    return _placements(scene, layout(scene, joint_gap), joint_gap)
+
+
+def _placements(scene: Scene, lay, joint_gap: float | None) -> list:
     if lay is None:
         return []
     piers, decks, _ = lay
@@ -177,15 +180,26 @@ class ClosedLoop:
     def __init__(self, scene: Scene, joint_gap: float | None = None):
         self.gap = JOINT_GAP if joint_gap is None else joint_gap
         lay = layout(scene, self.gap)
-        self.plan = plan(scene, self.gap)
+        self.plan = _placements(scene, lay, self.gap)
         n_piers, n_decks = (len(lay[0]), len(lay[1])) if lay else (0, 0)
         self.roles = ["pier"] * n_piers + ["deck"] * n_decks
         self.roles += ["cover"] * (len(self.plan) - len(self.roles))
+        # indices into plan, by role
+        self.piers = [k for k, r in enumerate(self.roles) if r == "pier"]
+        self.decks = [k for k, r in enumerate(self.roles) if r == "deck"]
+        self.covers = [k for k, r in enumerate(self.roles) if r == "cover"]
         self.issued = [None] * len(self.plan)     # the target each block was last sent to
         self.attempts = [0] * len(self.plan)
         self.faces = scene.faces
+        self.rays = skyline_ray_ys(*self.faces)
         self.lengths = [b.length for b in scene.blocks]
         self.stopped = False
+
+    def _span(self, scene: Scene, k: int):
+        """(low, high) y of placement k's block as it stands (a deck: its two ends)."""
+        i = self.plan[k].index
+        y, half = scene.blocks[i].pos[1], self.lengths[i] / 2
+        return y - half, y + half
 
     def _placed(self, scene: Scene, k: int) -> bool:
         return in_place(scene.blocks[self.plan[k].index], self.issued[k] or self.plan[k])
@@ -227,20 +241,15 @@ class ClosedLoop:
         creep by millimetres after their release): lay the deck after that hole again, between
         its neighbours as they stand, where both its holes clear the rays - if nothing rests
         on it and it has tries left. -> (placement or None, note)."""
-        decks = [j for j, r in enumerate(self.roles) if r == "deck"]
-        piers = [j for j, r in enumerate(self.roles) if r == "pier"]
-        rays = skyline_ray_ys(*self.faces)
-        span = lambda j: (scene.blocks[self.plan[j].index].pos[1] - self.lengths[self.plan[j].index] / 2,
-                          scene.blocks[self.plan[j].index].pos[1] + self.lengths[self.plan[j].index] / 2)
+        decks, rays = self.decks, self.rays
         pier_y = lambda j: scene.blocks[self.plan[j].index].pos[1]
         for n in range(1, len(decks)):
             k = decks[n]
-            prev_end, (start, end) = span(decks[n - 1])[1], span(k)
-            nxt = span(decks[n + 1])[0] if n + 1 < len(decks) else None
-            if _ray_clearance(prev_end, start, rays) >= 0:     # this deck's joint is clear
+            prev_end, start = self._span(scene, decks[n - 1])[1], self._span(scene, k)[0]
+            nxt = self._span(scene, decks[n + 1])[0] if n + 1 < len(decks) else None
+            now = _ray_clearance(prev_end, start, rays)     # -1 when a ray is in it: any clear spot beats it
+            if now >= 0:                                     # this deck's joint is clear
                 continue
-            now = min(_ray_clearance(prev_end, start, rays),
-                      _ray_clearance(end, nxt, rays) if nxt is not None else np.inf)
             p, ln = self.plan[k], self.lengths[self.plan[k].index]
             if self.attempts[k] >= MAX_ATTEMPTS or any(     # no tries left, or covered (the ray hits the cover)
                     placed[j] and self._rests_on(self.plan[j], self.issued[k] or p) for j in range(k + 1, len(self.plan))):
@@ -249,7 +258,7 @@ class ClosedLoop:
             hi_y = (nxt - self.gap - ln / 2) if nxt is not None else lo_y + FOLLOW_MAX
             best = None
             for y in np.arange(lo_y, hi_y + 1e-9, 0.0005):
-                if not self._supported(n, y, ln, prev_end, decks, piers, pier_y, room=nxt is None):
+                if not self._supported(n, y, ln, prev_end, pier_y, room=nxt is None):
                     continue
                 c = min(_ray_clearance(prev_end, y - ln / 2, rays),
                         _ray_clearance(y + ln / 2, nxt, rays) if nxt is not None else np.inf)
@@ -267,11 +276,7 @@ class ClosedLoop:
     def _target(self, scene: Scene, k: int) -> Placement:
         """Placement k, re-derived from the blocks it meets as they stand now, when they are in
         place and the result still rests on its supports; otherwise as planned."""
-        p, role = self.plan[k], self.roles[k]
-        decks = [j for j, r in enumerate(self.roles) if r == "deck"]
-        piers = [j for j, r in enumerate(self.roles) if r == "pier"]
-        ends = lambda j: (scene.blocks[self.plan[j].index].pos[1] - self.lengths[self.plan[j].index] / 2,
-                          scene.blocks[self.plan[j].index].pos[1] + self.lengths[self.plan[j].index] / 2)
+        p, role, decks = self.plan[k], self.roles[k], self.decks
         y = None
         if role == "deck" and decks.index(k) > 0:
             n = decks.index(k)
@@ -280,13 +285,12 @@ class ClosedLoop:
             # its neighbour on the way down: the grasp is never exactly where it was planned);
             # then it is widened as the plan did, to keep the holes between the rays.
             base = self.gap + RETRY_WIDEN * self.attempts[k]
-            prev_end = ends(prev)[1] if self._placed(scene, prev) else \
+            prev_end = self._span(scene, prev)[1] if self._placed(scene, prev) else \
                 self.plan[prev].y + self.lengths[self.plan[prev].index] / 2
             pier_y = lambda j: (scene.blocks[self.plan[j].index].pos[1] if self._placed(scene, j)
                                 else self.plan[j].y)
             # The joints still to make are aligned together, from the last deck as it stands:
             # this joint's width also decides where every later hole falls.
-            rays = skyline_ray_ys(*self.faces)
             chain = decks[n:]
             lens = [self.lengths[self.plan[j].index] for j in chain]
             best = None
@@ -295,9 +299,9 @@ class ClosedLoop:
                 for m, (l_m, e) in enumerate(zip(lens, extra)):
                     g = (base if m == 0 else self.gap) + e
                     y_m = end + g + l_m / 2
-                    if not self._supported(n + m, y_m, l_m, end, decks, piers, pier_y):
+                    if not self._supported(n + m, y_m, l_m, end, pier_y):
                         break
-                    clear = min(clear, _ray_clearance(end, end + g, rays))
+                    clear = min(clear, _ray_clearance(end, end + g, self.rays))
                     first = y_m if m == 0 else first
                     end = y_m + l_m / 2
                 else:
@@ -306,17 +310,18 @@ class ClosedLoop:
                         best = (score, first)
             y = best[1] if best else None
         elif role == "cover":
-            c = [j for j, r in enumerate(self.roles) if r == "cover"].index(k)
+            c = self.covers.index(k)            # cover c closes the joint after deck c
             a, b = decks[c], decks[c + 1]
             if self._placed(scene, a) and self._placed(scene, b):
-                y = (ends(a)[1] + ends(b)[0]) / 2
+                y = (self._span(scene, a)[1] + self._span(scene, b)[0]) / 2
         if y is None or abs(y - p.y) > FOLLOW_MAX or abs(y - p.y) < 1e-6:   # as planned
             return p
         return Placement(p.index, float(y), p.z, p.theta)
 
-    def _supported(self, n, y, ln, prev_end, decks, piers, pier_y, room=True) -> bool:
+    def _supported(self, n, y, ln, prev_end, pier_y, room=True) -> bool:
         """Deck n centred at y still rests on the pier under its joint, leaves the next deck
         room on the next pier, and (the last one) reaches onto cliff 1."""
+        decks, piers = self.decks, self.piers
         if n - 1 < len(piers):
             sy = pier_y(piers[n - 1])
             if prev_end - (sy - PIER_W / 2) < MIN_OVERLAP or (sy + PIER_W / 2) - (y - ln / 2) < MIN_OVERLAP:
