@@ -1,12 +1,17 @@
 """The paper's ablation at a scale this machine affords: full method vs PPG only vs PPG + PMR
-vs PPG + aux, the same env-step budget, >= 2 seeds each, on the hard gaps of 3 and 5 blocks.
+vs PPG + aux, the same env-step budget, >= 2 seeds each.
 
-    .venv/bin/python bench/ablation.py --steps 300000 --seeds 0,1      # runs, then plots
-    .venv/bin/python bench/ablation.py --plot-only                     # re-plot existing runs
+    .venv/bin/python bench/ablation.py --blocks 3 --gaps curriculum --steps 200000 --seeds 0,1 --parallel 2
+    .venv/bin/python bench/ablation.py --blocks 3,5 --gaps hard --steps 100000 --seeds 0   # session 2's pilot
+    .venv/bin/python bench/ablation.py --blocks 3 --gaps curriculum --plot-only            # re-plot
 
-Each run is a `cell train` in runs/ablation-<variant>-s<seed> (resumable: an interrupted
-sweep continues where it stopped); the curves go to docs/ablation.png, the table to
-docs/ablation.md (final evaluation success on the hard gaps, per N).
+--gaps hard trains on the hard gap range only; --gaps curriculum trains as the reference does
+(the adaptive hard-gap ratio, FACTS §6) and is evaluated, like every variant, on the hard range.
+Each run is a `cell train` in runs/ablation-<task>-<variant>-s<seed>, resumable: an interrupted
+sweep continues where it stopped. --parallel 2 runs two trainings at once with one rollout
+worker and one learner thread each (the same algorithm; it keeps both cores busy through the
+phases a single run leaves half idle). The curves go to docs/ablation-<task>.png; docs/ablation.md
+holds one table per task (the text under "## Reading" is kept).
 """
 import argparse
 import csv
@@ -16,16 +21,33 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = {"full": [], "ppg": ["--pmr", "none", "--no-aux"], "ppg+pmr": ["--no-aux"], "ppg+aux": ["--pmr", "none"]}
+DOC = ROOT / "docs" / "ablation.md"
 
 
-def run(variant, seed, steps, envs):
-    name = f"ablation-{variant}-s{seed}"
+def task_tag(blocks, gaps):
+    return "n" + "".join(str(n) for n in blocks) + gaps
+
+
+def command(tag, blocks, gaps, variant, seed, steps, a, parallel):
+    name = f"ablation-{tag}-{variant}-s{seed}"
     ck = ROOT / "runs" / name / "checkpoint" / "trainer.pt"
     base = [sys.executable, "-m", "cell.cli", "train", "--quiet"]
-    args = (["--resume", name, "--steps", str(steps)] if ck.exists() else
-            ["--run", name, "--steps", str(steps), "--blocks-choices", "3,5", "--gap-hard", "--seed", str(seed),
-             "--envs", str(envs), "--eval-every", "5", "--eval-episodes", "32", *VARIANTS[variant]])
-    subprocess.run(base + args, check=True, cwd=ROOT)
+    lean = ["--workers", "1", "--threads", "1"] if parallel > 1 else []
+    if ck.exists():
+        return base + ["--resume", name, "--steps", str(steps)] + (["--threads", "1"] if parallel > 1 else [])
+    return base + ["--run", name, "--steps", str(steps), "--blocks-choices", ",".join(map(str, blocks)),
+                   *(["--gap-hard"] if gaps == "hard" else []), "--seed", str(seed), "--envs", str(a.envs),
+                   "--eval-every", str(a.eval_every), "--eval-episodes", str(a.eval_episodes),
+                   *lean, *VARIANTS[variant]]
+
+
+def sweep(tag, blocks, gaps, seeds, steps, a):
+    jobs = [command(tag, blocks, gaps, v, s, steps, a, a.parallel) for v in VARIANTS for s in seeds]
+    for i in range(0, len(jobs), a.parallel):
+        procs = [subprocess.Popen(j, cwd=ROOT) for j in jobs[i:i + a.parallel]]
+        codes = [p.wait() for p in procs]
+        if any(codes):
+            sys.exit(f"ablation: a training exited with {codes}; the sweep resumes where it stopped")
 
 
 def rows(name):
@@ -36,61 +58,91 @@ def rows(name):
         return list(csv.DictReader(f))
 
 
-def plot(seeds):
+def smooth(ys, k=3):
+    return [sum(ys[max(0, i - k + 1):i + 1]) / len(ys[max(0, i - k + 1):i + 1]) for i in range(len(ys))]
+
+
+def plot(tag, blocks, gaps, seeds, a):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
-    table = ["| variant | seeds | env steps | eval N=3 (hard) | eval N=5 (hard) | training episodes N=3 | N=5 |",
-             "|---|---|---|---|---|---|---|"]
+    panels = [("eval", n) for n in blocks] + [("train", n) for n in blocks]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.5))
+    head = (["| variant | seeds | env steps |"] + [f" eval N={n} (hard) |" for n in blocks]
+            + [f" training episodes N={n} |" for n in blocks])
+    table = ["".join(head), "|" + "---|" * (3 + 2 * len(blocks))]
     for v in VARIANTS:
-        finals, train = {3: [], 5: []}, {3: [], 5: []}
-        steps = 0
+        final, train, steps = {n: [] for n in blocks}, {n: [] for n in blocks}, 0
         for s in seeds:
-            every = rows(f"ablation-{v}-s{s}")
-            r = [x for x in every if x.get("eval_hard_3")]
-            if not r:
+            every = rows(f"ablation-{tag}-{v}-s{s}")
+            ev = [x for x in every if x.get(f"eval_hard_{blocks[0]}")]
+            if not ev:
                 continue
-            for n in (3, 5):      # success of the training episodes (hard gaps, restarts included), last 10 it.
+            steps = max(steps, int(float(ev[-1]["env_steps"])))
+            style = dict(color=f"C{list(VARIANTS).index(v)}", alpha=1.0 if s == seeds[0] else 0.55,
+                         ls="-" if s == seeds[0] else "--", label=f"{v} s{s}")
+            for ax, (kind, n) in zip(axes, panels):
+                src, col = (ev, f"eval_hard_{n}") if kind == "eval" else (every, f"success_{n}")
+                pts = [(float(x["env_steps"]) / 1e6, float(x[col])) for x in src if x.get(col)]
+                if pts:
+                    ax.plot([p[0] for p in pts], smooth([p[1] for p in pts], 3 if kind == "eval" else 10), **style)
+            for n in blocks:     # final: the mean of the last 3 evaluations; training: the last 10 iterations
+                final[n].append(sum(float(x[f"eval_hard_{n}"]) for x in ev[-3:]) / len(ev[-3:]))
                 last = [float(x[f"success_{n}"]) for x in every[-10:] if x.get(f"success_{n}")]
                 train[n].append(sum(last) / max(len(last), 1))
-            steps = max(steps, int(float(r[-1]["env_steps"])))
-            for ax, n in zip(axes, (3, 5)):
-                ax.plot([float(x["env_steps"]) / 1e6 for x in r], [float(x[f"eval_hard_{n}"]) for x in r],
-                        label=f"{v} s{s}", color=f"C{list(VARIANTS).index(v)}", alpha=0.5 + 0.5 * (s == seeds[0]))
-                finals[n].append(sum(float(x[f"eval_hard_{n}"]) for x in r[-3:]) / len(r[-3:]))
-        if finals[3]:
-            table.append(f"| {v} | {len(finals[3])} | {steps} | "
-                         + " | ".join(f"{sum(finals[n]) / len(finals[n]):.3f} ({', '.join(f'{x:.2f}' for x in finals[n])})"
-                                      for n in (3, 5)) + " | "
-                         + " | ".join(f"{sum(train[n]) / len(train[n]):.3f}" for n in (3, 5)) + " |")
-    for ax, n in zip(axes, (3, 5)):
-        ax.set_title(f"N = {n}, hard gaps: evaluation success")
+        if final[blocks[0]]:
+            cells = [f"{sum(final[n]) / len(final[n]):.3f} ({', '.join(f'{x:.2f}' for x in final[n])})" for n in blocks]
+            cells += [f"{sum(train[n]) / len(train[n]):.3f}" for n in blocks]
+            table.append(f"| {v} | {len(final[blocks[0]])} | {steps} | " + " | ".join(cells) + " |")
+    for ax, (kind, n) in zip(axes, panels):
+        ax.set_title(f"N = {n}: " + ("evaluation, hard gaps" if kind == "eval" else "training episodes"), fontsize=9)
         ax.set_xlabel("env steps (millions)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    axes[0].set_ylabel("success rate")
+    axes[0].legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(ROOT / "docs" / "ablation.png", dpi=90)
-    (ROOT / "docs" / "ablation.md").write_text(
-        "# Ablation (bench/ablation.py)\n\nEvaluation success at the end of the budget (argmax, no restarts, "
-        "hard gap range; 32 episodes per N every 5 iterations, the mean of the last 3 evaluations), "
-        "mean over seeds.\n\n" + "\n".join(table) + "\n\n![curves](ablation.png)\n")
+    png = ROOT / "docs" / f"ablation-{tag}.png"
+    fig.savefig(png, dpi=90)
+    section = (f"## Task {tag}: N in {{{', '.join(map(str, blocks))}}}, "
+               + ("hard gaps only" if gaps == "hard" else "gap curriculum as the reference trains") + "\n\n"
+               f"Evaluation: argmax, no restarts, hard gap range, {a.eval_episodes} episodes per N every "
+               f"{a.eval_every} iterations; the final figure is the mean of the last 3 evaluations, per seed in "
+               "brackets. Training episodes: success of the last 10 iterations (restarts included).\n\n"
+               + "\n".join(table) + f"\n\n![curves]({png.name})\n")
+    write_section(tag, section)
     print("\n".join(table))
+
+
+def write_section(tag, section):
+    """docs/ablation.md: one section per task, replaced in place; everything else is kept."""
+    text = DOC.read_text() if DOC.exists() else "# Ablation (bench/ablation.py)\n\n## Reading\n"
+    parts = text.split("\n## ")
+    marker = f"Task {tag}:"
+    kept = [p for p in parts[1:] if not p.startswith(marker)]
+    reading = [p for p in kept if p.startswith("Reading")]
+    others = [p for p in kept if not p.startswith("Reading")]
+    body = [parts[0].rstrip("\n") + "\n"] + others + [section[3:]] + reading
+    DOC.write_text("\n## ".join(b.rstrip("\n") + "\n" for b in body))
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--steps", type=int, default=300_000)
+    p.add_argument("--blocks", default="3,5", help="N drawn uniformly from these (default 3,5)")
+    p.add_argument("--gaps", choices=["hard", "curriculum"], default="hard")
+    p.add_argument("--steps", type=int, default=300_000, help="env steps per run")
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--envs", type=int, default=32)
+    p.add_argument("--eval-every", type=int, default=5, help="iterations")
+    p.add_argument("--eval-episodes", type=int, default=32, help="per N")
+    p.add_argument("--parallel", type=int, default=1, choices=[1, 2], help="trainings at once")
     p.add_argument("--plot-only", action="store_true")
     a = p.parse_args()
+    blocks = [int(n) for n in a.blocks.split(",")]
     seeds = [int(s) for s in a.seeds.split(",")]
+    tag = task_tag(blocks, a.gaps)
     if not a.plot_only:
-        for s in seeds:
-            for v in VARIANTS:
-                run(v, s, a.steps, a.envs)
-    plot(seeds)
+        sweep(tag, blocks, a.gaps, seeds, a.steps, a)
+    plot(tag, blocks, a.gaps, seeds, a)
 
 
 if __name__ == "__main__":

@@ -26,9 +26,10 @@ COMPONENTS = ("designer", "planner", "twin")
 STATE_HZ = 100.0                     # arm states on the bus, wall clock
 
 
-def instruction_of(p: Placement | None, scene: Scene, step: int, source: str) -> Instruction:
+def instruction_of(p: Placement | None, scene: Scene, step: int, source: str, final: bool = False) -> Instruction:
     if p is None:
-        return Instruction(block_id=-1, index=-1, y=0.0, z=0.0, theta=0.0, step=step, source=source, done=True)
+        return Instruction(block_id=-1, index=-1, y=0.0, z=0.0, theta=0.0, step=step, source=source, done=True,
+                           final=final)
     return Instruction(block_id=scene.blocks[p.index].id, index=p.index, y=p.y, z=p.z, theta=p.theta,
                        step=step, source=source)
 
@@ -76,7 +77,9 @@ class DesignerService:
             if note:   # the recording marks every step that departs from the step-0 plan
                 level = "warning" if p is None else "info"
                 self._log(level, f"re-design at step {step}: {note}")
-            return instruction_of(p, scene, step, "scripted")
+            # The scripted designer's no-op is its last word (all placed, or it gave up): the
+            # scene will not change by itself, so asking again until the step limit is idle time.
+            return instruction_of(p, scene, step, "scripted", final=p is None)
         if self.search is not None:
             from .designer.env import decode
             a, info = self.search.step(scene, step)
@@ -125,9 +128,9 @@ class TwinService:
 
     def __init__(self, bus, scene: Scene, low_level: str = "motion", gui: bool = False, seed: int = 0,
                  rate: float = 100.0, scan: str = "perception", hw=None, scene_source=None):
-        from .sim_twin.world import REFERENCE, World
+        from .sim_twin.world import TWIN, World
         self.bus = bus
-        self.world = World(scene, REFERENCE, full=True, gui=gui, seed=seed)
+        self.world = World(scene, TWIN, full=True, gui=gui, seed=seed)
         self.low_level = low_level
         self.rate = rate
         self.scan_mode = scan

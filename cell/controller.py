@@ -166,6 +166,10 @@ class Controller:
                                                                              source=scan.source))
                 rep.stages.append((Stage.DESIGN.value, step, time.monotonic() - ts))
                 self.bus.publish(INSTRUCTION, ins)
+                if ins.done and ins.final:     # the designer has nothing further to try
+                    self._enter(Stage.FAILED, step, t0, f"no bridge: the designer has nothing further to try "
+                                                        f"after {step} design steps")
+                    break
                 if ins.done:      # the designer's no-op: nothing moves, the step counts
                     continue
                 self._enter(Stage.PLAN, step, t0, f"block {ins.block_id} -> y {ins.y:.3f} z {ins.z:.3f}")

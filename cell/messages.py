@@ -131,6 +131,7 @@ class Instruction(Message):
     step: int = 0
     source: str = "policy"           # policy | search
     done: bool = False
+    final: bool = False
 
 
 @_register

@@ -16,7 +16,7 @@ import numpy as np
 from ..planner.robot import FINGER_CLOSED, FINGER_OPEN, FINGER_OPEN_GAP, Limits, home_q
 from ..planner.timing import Trajectory, limit_violation, time_path
 from ..scene import Scene
-from ..sim_twin.world import REFERENCE, World, p as _pb
+from ..sim_twin.world import TWIN, World, p as _pb
 from .base import Arm, ArmState, DriverError, ErrorCode, WarningCode
 
 GRIP_FORCE = 40.0              # N per finger (the URDF's effort)
@@ -34,7 +34,7 @@ class TwinArm(Arm):
     def __init__(self, world: World | None = None, scene: Scene | None = None, limits: Limits = Limits(),
                  release_sigma: float = 0.0, seed: int = 0, home=None,
                  position_gain: float = 0.3, velocity_gain: float = 1.0):
-        self.world = world or World(scene, REFERENCE, full=True, seed=seed)
+        self.world = world or World(scene, TWIN, full=True, seed=seed)
         if world is not None and scene is not None:
             self.world.load_scene(scene)
         self.p = self.world.p
@@ -263,6 +263,7 @@ class TwinArm(Arm):
         sid, (held, grip), self.error, self.warning, self.clock, finger, target = snap
         self._detach()
         self.p.restoreState(sid)
+        self.world.wake()
         if held is not None:
             self._constrain(held, grip)
         self._command(target, np.zeros(7))

@@ -9,11 +9,17 @@ driver, the verifier, the rendered camera); what differs is the `Profile`:
   as every moving block has been at rest for two checks in a row, and blocks parked in
   their table slots taken out of the simulation (they cannot touch anything in the valley
   and the observation does not depend on where they lie).
+* `TWIN` — REFERENCE, with resting blocks put to sleep: the twin and the emulated arm run
+  physics for the whole of a build (≈17 s of contact per pick-and-place), and a standing
+  structure otherwise creeps along the gap by solver jitter, 4–20 mm per pick-and-place
+  (docs/status.md). A block whose speed stays under 3 cm/s for 2 s (Bullet's fixed sleep
+  time) stops being integrated until something active touches it; a teleport wakes them all.
 
 `full=True` adds the table mesh and the xArm7; training worlds leave both out.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -56,11 +62,15 @@ class Profile:
     rest_checks: int                  # consecutive at-rest checks to stop
     park_static: bool                 # take parked blocks out of the simulation
     stacked_norm: bool = False        # reference: norm of all stacked velocities
+    sleep_threshold: float | None = None   # (m/s)^2; None: blocks never sleep
 
 
 REFERENCE = Profile("reference", 1 / 240, None, 100, 50, 500, 1e-3, None, 1, False, stacked_norm=True)
 FAST = Profile("fast", 1 / 120, 10, 6, 3, 250, 4e-3, 4e-2, 2, True)
-PROFILES = {"reference": REFERENCE, "fast": FAST}
+# 1e-3 (m/s)^2: jitter never reaches 3 cm/s, a block that really falls or tips passes it
+# within a few hundredths of a second; measured in bench/creep.py
+TWIN = dataclasses.replace(REFERENCE, name="twin", sleep_threshold=1e-3)
+PROFILES = {"reference": REFERENCE, "fast": FAST, "twin": TWIN}
 
 
 @dataclass
@@ -170,6 +180,9 @@ class World:
             if i < len(self.parked):
                 self.parked[i] = False
             self.p.changeDynamics(body, -1, lateralFriction=BLOCK_FRICTION, linearDamping=LINEAR_DAMPING)
+            if self.profile.sleep_threshold is not None:
+                self.p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
+                                      sleepThreshold=self.profile.sleep_threshold)
             if i < len(self.blocks):
                 self.blocks[i], self.lengths[i] = body, b.length
             else:
@@ -189,6 +202,7 @@ class World:
             self.p.changeDynamics(self.blocks[i], -1, restitution=float(self.restitution[i]))
         if scene.joints is not None and self.robot is not None:
             self.set_arm(scene.joints)
+        self.wake()
 
     def _set_parked(self, i: int, parked: bool):
         """A parked block is static and collides with nothing (FAST profile only)."""
@@ -250,6 +264,15 @@ class World:
         self._set_parked(i, self.profile.park_static and at_slot(i, pos, quat))
         self.p.resetBasePositionAndOrientation(self.blocks[i], pos, quat)
         self.p.resetBaseVelocity(self.blocks[i], (0, 0, 0), (0, 0, 0))
+        self.wake()
+
+    def wake(self):
+        """Wake sleeping blocks (TWIN): a teleport moves a body without a contact event, so
+        what it now rests on, or no longer rests on, would not notice. (A velocity set in the
+        same step as a wake-up is dropped by PyBullet: poses, not velocities, are what moves.)"""
+        if self.profile.sleep_threshold is not None:
+            for body in self.blocks:
+                self.p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
 
     def step(self, n: int = 1):
         for _ in range(n):

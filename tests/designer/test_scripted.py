@@ -204,3 +204,27 @@ def test_the_designer_service_re_designs_from_each_scan_and_logs_the_departures(
     assert any("laid against its neighbour" in t for t in redesigns)
     scene.meta["step"] = len(plan)
     assert service.design(SceneMsg.of(scene, stage="design", source="twin")).done
+
+
+def test_the_controller_ends_a_build_when_the_scripted_designer_has_nothing_further():
+    """A scripted no-op is final: the controller stops at that step instead of asking again
+    until the step limit (the planner and twin are on the bus but never asked to move)."""
+    from cell.bus import Bus
+    from cell.components import DesignerService
+    from cell.controller import Controller
+    from cell.messages import SceneMsg
+    hopeless = make_scene([0.10, 0.10, 0.10], 0.75)
+    a, b = Bus.pair()
+    try:
+        DesignerService(a, scripted=True)
+        moves = []
+        a.serve("rpc/scan", lambda _: SceneMsg.of(hopeless, stage="scan", source="twin"))
+        a.serve("rpc/plan", lambda ins: moves.append(ins))
+        for name in ("planner", "twin"):
+            a.declare_alive(name)
+        rep = Controller(b, max_steps=30).run()
+    finally:
+        b.close()
+        a.close()
+    assert rep.fault is None and not rep.verified
+    assert rep.steps == 0 and rep.moves == 0 and not moves

@@ -1,11 +1,12 @@
-"""The twin's success verdict (FACTS §1.5) on hand-built scenes, in both physics profiles."""
+"""The twin's success verdict (FACTS §1.5) on hand-built scenes, in every physics profile."""
 import math
 
 import numpy as np
+import pybullet as pb
 import pytest
 
 from cell.scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, RAY_SPACING, make_scene
-from cell.sim_twin.world import (DECK_Z, FAST, RAY_HIT_MIN_Z, REFERENCE, SKYLINE_LEN,
+from cell.sim_twin.world import (DECK_Z, FAST, RAY_HIT_MIN_Z, REFERENCE, SKYLINE_LEN, TWIN,
                                  World, scene_from_state)
 
 S45 = math.sqrt(0.5)
@@ -37,7 +38,7 @@ CANTILEVER_STAYS = [(0.24, 0.47, DECK, FLAT)]     # rests on cliff 0, covers hal
 ON_THE_FLOOR = [(0.20, 0.60, BLOCK_HALF_W, FLAT)]
 
 
-@pytest.fixture(params=[FAST, REFERENCE], ids=lambda p: p.name)
+@pytest.fixture(params=[FAST, REFERENCE, TWIN], ids=lambda p: p.name)
 def profile(request):
     return request.param
 
@@ -92,6 +93,31 @@ def test_cantilever_that_falls_fails(world_of):
     assert w.poses()[0][2] < DECK - 0.05       # it tipped into the valley
     heights, counts = w.skyline()
     assert not counts.any()
+
+
+def test_a_cantilever_left_at_rest_first_still_falls_when_uncovered(world_of, profile):
+    """Sleep (TWIN) must not freeze what is not supported: a deck resting on a pier and cliff 0
+    falls once the pier is taken away, however long it lay still before."""
+    w = settled(world_of, 0.20, [(0.20, 0.60, PIER, STAND), (0.24, 0.52, DECK, FLAT)])
+    w.step(int(3.0 / profile.dt))                       # longer than Bullet's 2 s sleep time
+    assert w.poses()[1][2] == pytest.approx(DECK, abs=3e-3)
+    w.teleport(0, (CLIFF_X + 0.2, 0.60, BLOCK_HALF_W + 1e-3), FLAT)   # the pier, laid down aside
+    w.settle()
+    w.step(int(1.0 / profile.dt))
+    assert w.poses()[1][2] < DECK - 0.05
+
+
+def test_a_block_at_rest_is_knocked_by_a_moving_one(world_of, profile):
+    """A sleeping block wakes on contact: thrown against it, a block pushes it along."""
+    w = world_of(build(0.40, [(0.10, 0.50, BLOCK_HALF_W, FLAT), (0.10, 0.70, BLOCK_HALF_W, FLAT)],
+                       validate=False))
+    w.settle()
+    w.step(int(3.0 / profile.dt))
+    w.p.changeDynamics(w.blocks[1], -1, activationState=pb.ACTIVATION_STATE_WAKE_UP)   # only the thrown one
+    w.step()                  # (a velocity set in the same step as the wake-up is dropped)
+    w.p.resetBaseVelocity(w.blocks[1], (0, -2.0, 0), (0, 0, 0))
+    w.step(int(1.0 / profile.dt))
+    assert w.poses()[0][1] < 0.50 - 0.01
 
 
 def test_cantilever_that_stays_fails(world_of):
@@ -189,3 +215,24 @@ def test_teleport_off_the_bridge_breaks_it(world_of):
     w.teleport(0, (CLIFF_X, 0.60, 1.0), FLAT)      # pull the pier out from under the decks
     w.settle()
     assert not w.success()
+
+
+def test_a_standing_bridge_does_not_creep_in_the_twin_profile():
+    """The scripted layout of a headline task, then 17 s of physics per placement (the arm's
+    time): REFERENCE creeps by millimetres along the gap (bench/creep.py), TWIN stays put."""
+    from cell.designer import scripted
+    from cell.tasks import TaskConfig, hard_range, task_from_seed
+    s = task_from_seed(3, TaskConfig(n_choices=(7,), gap_range=hard_range(7)))
+    plan = scripted.plan(s)
+    drift = {}
+    for profile in (REFERENCE, TWIN):
+        w = World(s, profile, seed=3)
+        try:
+            for p in plan:
+                w.teleport(p.index, p.pos, p.quat)
+                w.settle()
+                w.step(int(17.0 / profile.dt))
+            drift[profile.name] = max(abs(w.poses()[q.index][1] - q.y) for q in plan)
+        finally:
+            w.close()
+    assert drift["twin"] < 0.004 < drift["reference"]
