@@ -193,11 +193,25 @@ class TwinCamera:
 
     # -- images ------------------------------------------------------------------------------
     def render(self, T_table_cam):
-        """Clean (rgb uint8 HxWx3, depth float32 metres HxW) seen from T_table_cam."""
+        """Clean (rgb uint8 HxWx3, depth float32 metres HxW) seen from T_table_cam.
+
+        The camera rides on the gripper (eye-in-hand): where it looks from, the arm is behind
+        it, not wherever the twin's arm stands now. So the arm is taken out of the picture for
+        the render (no physics step happens meanwhile): left at home, it hid cliff 0's marker
+        from every view when that cliff stood under the hand (3 of 80 headline tasks)."""
         self._sync_markers()
         K = self.K
-        _, _, rgba, zbuf, _ = self.world.p.getCameraImage(
-            K.width, K.height, view_matrix(T_table_cam), projection_matrix(K), renderer=p.ER_TINY_RENDERER)
+        w = self.world
+        robot = getattr(w, "robot", None)
+        if robot is not None:
+            pose = w.p.getBasePositionAndOrientation(robot)
+            w.p.resetBasePositionAndOrientation(robot, (0.0, 0.0, -10.0), pose[1])
+        try:
+            _, _, rgba, zbuf, _ = w.p.getCameraImage(
+                K.width, K.height, view_matrix(T_table_cam), projection_matrix(K), renderer=p.ER_TINY_RENDERER)
+        finally:
+            if robot is not None:
+                w.p.resetBasePositionAndOrientation(robot, *pose)
         rgb = np.asarray(rgba, np.uint8).reshape(K.height, K.width, 4)[..., :3].copy()
         z = np.asarray(zbuf, np.float64).reshape(K.height, K.width)
         depth = FAR * NEAR / (FAR - (FAR - NEAR) * z)

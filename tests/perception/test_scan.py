@@ -127,3 +127,25 @@ def test_repeated_twin_scans_see_no_stale_markers():
         assert abs(second.blocks[0].pos[1] - 0.5) < 0.002 and rep["blocks"][0]["centre_mm"] < 2
     finally:
         world.close()
+
+
+def test_the_arm_at_home_does_not_hide_a_cliff_from_the_wrist_camera():
+    """Cliff 0 right under the home pose (headline task 30 of the builds bench): the camera
+    rides on the gripper, so the arm standing at home is not in its picture; the arm is back
+    where it was afterwards."""
+    from cell.designer.evaluate import EVAL_SEED_BASE
+    from cell.perception import scan_twin
+    from cell.planner.robot import home_q
+    from cell.sim_twin.world import TWIN, World
+    from cell.tasks import HEADLINE, TaskConfig, task_from_seed
+    task = task_from_seed(EVAL_SEED_BASE + 30, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]))
+    assert abs(min(c.pos[1] for c in task.cliffs) - 0.30) < 0.01      # under the hand at home
+    world = World(task, TWIN, full=True)
+    try:
+        world.set_arm(home_q())
+        before = world.p.getBasePositionAndOrientation(world.robot), world.arm()
+        scene, rep = scan_twin(world, 0, realsense=False)
+        assert len(scene.cliffs) == 2 and rep["gap_mm"] < 3
+        assert world.p.getBasePositionAndOrientation(world.robot) == before[0] and world.arm() == before[1]
+    finally:
+        world.close()
