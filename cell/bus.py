@@ -261,7 +261,13 @@ class Bus:
             except Exception as e:
                 reply = RpcError(text=f"{type(e).__name__}: {e}" if not isinstance(e, (Fault, UsageError,
                                                                                      MessageError)) else str(e))
-            query.reply(query.key_expr, reply.encode(), encoding="application/json")
+            try:
+                query.reply(query.key_expr, reply.encode(), encoding="application/json")
+            finally:
+                # Finish the query now: zenoh hands the requester its reply when the query is
+                # finished, and a handler frame kept alive by a reference cycle (an exception
+                # in a local) would otherwise hold it until the garbage collector runs.
+                query.drop()
         return self._keep(self.session.declare_queryable(self.key(suffix), on_query))
 
     def request(self, suffix: str, msg: Message | None = None, timeout: float = 5.0) -> Message:

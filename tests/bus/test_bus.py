@@ -64,6 +64,34 @@ def test_request_reply(pair):
     assert reply == traj and seen == [ins]
 
 
+def test_a_reply_is_not_held_back_by_a_handler_that_leaves_its_frame_alive(pair):
+    """A handler whose frame outlives it (here: an exception kept in a local, a reference cycle
+    through its traceback; the planner does this when it keeps the best failure) keeps the
+    query object alive until the garbage collector runs. Zenoh delivers the reply of a query
+    only once the query is finished, so without closing it the request waited for its whole
+    timeout (a failed plan took 60 s in a build)."""
+    import gc
+    a, b = pair
+
+    def handler(ins):
+        try:
+            raise ValueError("no path")
+        except ValueError as e:
+            kept = e                            # kept -> traceback -> this frame -> its caller
+        return Status(stage="planned", detail=str(kept))
+    a.serve("rpc/plan", handler)
+    ins = Instruction(block_id=1, index=1, y=0.6, z=0.27, theta=0.0)
+    gc.disable()
+    try:
+        _retry(lambda: b.request("rpc/plan", ins, timeout=3))      # the session is up
+        t0 = time.monotonic()
+        reply = b.request("rpc/plan", ins, timeout=20)
+        waited = time.monotonic() - t0
+    finally:
+        gc.enable()
+    assert reply.detail == "no path" and waited < 10      # a reply, not the 20 s timeout
+
+
 def test_request_failures_are_faults(pair):
     a, b = pair
     a.serve("rpc/design", lambda scene: 1 / 0)
