@@ -97,7 +97,7 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             rec = Recorder(bus, out, run=dict(task=scene.to_dict(), policy=card, seed=seed, low_level=low_level,
                                               arm=arm, scan=("perception (the twin's camera) for the first scan, then the twin's state"
                                                                 if scan == "perception" else "ground truth of the twin"),
-                                              designer=designer)).start()
+                                              designer=designer, physics="twin")).start()
         if "twin" in serve_local:
             twin = TwinService(bus, scene, low_level=low_level, gui=gui, seed=seed, scan=scan, hw=hw,
                                scene_source=scene_source)

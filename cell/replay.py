@@ -204,14 +204,16 @@ def replay_in_twin(rec: Recording) -> dict:
     from .drivers.twin import TwinArm
     from .planner.service import ExecutablePlan
     from .scene import Scene
-    from .sim_twin.world import REFERENCE, World
+    from .sim_twin.world import PROFILES, REFERENCE, World
     task = rec.run.get("task")
+    # the physics the run had: recordings from before the TWIN profile name none (REFERENCE)
+    profile = PROFILES.get(rec.run.get("physics"), REFERENCE)
     scene = Scene.from_dict(task) if isinstance(task, dict) else rec.initial_scene
     if scene is None:
         raise UsageError(f"replay: {rec.path} holds no scene to build the twin from")
     executed = {r.msg.step for r in rec.of(Status) if r.msg.stage == "verify"}   # verify follows a done execute
     trajs = [r.msg for r in rec.of(TrajectoryMsg) if r.msg.ok and r.msg.step in executed]
-    world = World(scene, REFERENCE, full=True)
+    world = World(scene, profile, full=True)
     arm = None
     try:
         for msg in trajs:

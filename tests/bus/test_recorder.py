@@ -145,16 +145,18 @@ def test_recorder_is_thread_safe(tmp_path):
     assert r.complete and sum(r.channels.values()) == 2000
 
 
-def test_replay_in_twin(tmp_path):
+@pytest.mark.parametrize("physics", [None, "twin"])
+def test_replay_in_twin(tmp_path, physics):
     """Recorded teleport commands replayed in a rebuilt twin end where the run ended; a
-    trajectory of a step that never reached verify (not executed) is not replayed."""
+    trajectory of a step that never reached verify (not executed) is not replayed. The twin
+    has the physics the run names (none named: REFERENCE, as before the TWIN profile)."""
     from cell.messages import Status, TrajectoryMsg
-    from cell.sim_twin.world import REFERENCE, World
+    from cell.sim_twin.world import PROFILES, REFERENCE, World
     path = tmp_path / "twin.mcap"
-    rec = Recorder(path=path, run={"task": SCENE.to_dict()})
+    rec = Recorder(path=path, run={"task": SCENE.to_dict(), **({"physics": physics} if physics else {})})
     t0 = time.time_ns()
     rec.write(SceneMsg.of(SCENE, stage="scan"), t_ns=t0)
-    w = World(SCENE, REFERENCE, full=True)
+    w = World(SCENE, PROFILES.get(physics, REFERENCE), full=True)
     target = [0, SCENE.valley_y, 0.1, 1.5707963]            # a standing pier in the valley
     w.teleport(0, (1.3, target[1], target[2]), (0.7071068, 0.0, 0.0, 0.7071068))
     w.settle()
