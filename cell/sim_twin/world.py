@@ -19,10 +19,9 @@ driver, the verifier, the rendered camera); what differs is the `Profile`:
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -69,7 +68,7 @@ REFERENCE = Profile("reference", 1 / 240, None, 100, 50, 500, 1e-3, None, 1, Fal
 FAST = Profile("fast", 1 / 120, 10, 6, 3, 250, 4e-3, 4e-2, 2, True)
 # 1e-3 (m/s)^2: jitter never reaches 3 cm/s, a block that really falls or tips passes it
 # within a few hundredths of a second; measured in bench/creep.py
-TWIN = dataclasses.replace(REFERENCE, name="twin", sleep_threshold=1e-3)
+TWIN = replace(REFERENCE, name="twin", sleep_threshold=1e-3)
 PROFILES = {"reference": REFERENCE, "fast": FAST, "twin": TWIN}
 
 
