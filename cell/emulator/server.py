@@ -14,6 +14,7 @@ given for other clients, but the SDK will not find them.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import random
 import socket
@@ -209,10 +210,8 @@ class XArmEmulator:
         except OSError:
             return
         finally:
-            try:
+            with contextlib.suppress(OSError):
                 conn.close()
-            except OSError:
-                pass
 
     def _serve_scene(self, conn: socket.socket):
         """Not the xArm protocol: the emulated world as a Scene (JSON, one line), what a perfect
@@ -226,10 +225,8 @@ class XArmEmulator:
         except OSError:
             pass
         finally:
-            try:
+            with contextlib.suppress(OSError):
                 conn.close()
-            except OSError:
-                pass
 
     def _serve_reports(self, conn: socket.socket, size: int):
         period = 1.0 / self.report_hz
@@ -249,7 +246,5 @@ class XArmEmulator:
         except OSError:
             return
         finally:
-            try:
+            with contextlib.suppress(OSError):
                 conn.close()
-            except OSError:
-                pass

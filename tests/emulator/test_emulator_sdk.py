@@ -96,6 +96,15 @@ def test_stalled_controller_times_the_sdk_out(emulator, sdk):
 def test_scene_port_serves_the_emulated_world(emulator):
     from cell.emulator import fetch_scene
     emu = emulator()
+    # the emulated world steps on its own thread: wait until the blocks have settled (they
+    # sleep), or on a loaded machine the scene and the poses are read a few steps apart
+    before, deadline = None, time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        now = emu.controller.block_poses()
+        if now == before:
+            break
+        before = now
+        time.sleep(0.3)
     scene = fetch_scene(emu.host)
     assert scene.source == "emulator" and len(scene.blocks) == 3
     np.testing.assert_allclose([b.pos for b in scene.blocks], emu.controller.block_poses(), atol=1e-9)
