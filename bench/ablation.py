@@ -3,7 +3,7 @@ vs PPG + aux, the same env-step budget, >= 2 seeds each.
 
     .venv/bin/python bench/ablation.py --blocks 3 --gaps curriculum --steps 200000 --seeds 0,1 --parallel 2
     .venv/bin/python bench/ablation.py --blocks 3,5 --gaps hard --steps 100000 --seeds 0   # session 2's pilot
-    .venv/bin/python bench/ablation.py --blocks 3 --gaps curriculum --plot-only            # re-plot
+    .venv/bin/python bench/ablation.py --blocks 3 --gaps curriculum --plot-only --final-eval 256  # re-plot
 
 --gaps hard trains on the hard gap range only; --gaps curriculum trains as the reference does
 (the adaptive hard-gap ratio, FACTS §6) and is evaluated, like every variant, on the hard range.
@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))     # the cell package, for --final-eval
 VARIANTS = {"full": [], "ppg": ["--pmr", "none", "--no-aux"], "ppg+pmr": ["--no-aux"], "ppg+aux": ["--pmr", "none"]}
 DOC = ROOT / "docs" / "ablation.md"
 
@@ -62,15 +63,51 @@ def smooth(ys, k=3):
     return [sum(ys[max(0, i - k + 1):i + 1]) / len(ys[max(0, i - k + 1):i + 1]) for i in range(len(ys))]
 
 
-def plot(tag, blocks, gaps, seeds, a):
+def final_eval(tag, blocks, seeds, episodes):
+    """Each run's last weights, argmax on the hard range, `episodes` per N with cell eval's
+    seeds (disjoint from training's and from the in-run evaluations'): a tighter figure than
+    the in-run evaluations of a policy still moving. Cached in runs/NAME/final-eval.json."""
+    import json
+    import os
+    import torch
+    from cell.designer.evaluate import run_episodes
+    from cell.designer.policy import ActorCritic, PolicyConfig
+    from cell.designer.vec_env import VecEnv
+    from cell.tasks import TaskConfig, hard_range
+    out = {}
+    with VecEnv(min(16, episodes), os.cpu_count()) as venv:
+        for v in VARIANTS:
+            for s in seeds:
+                run = ROOT / "runs" / f"ablation-{tag}-{v}-s{s}"
+                cache, ck = run / "final-eval.json", run / "checkpoint" / "trainer.pt"
+                if not ck.exists():
+                    continue
+                state = torch.load(ck, weights_only=False, map_location="cpu")
+                got = json.loads(cache.read_text()) if cache.exists() else {}
+                if got.get("env_steps") != state["env_steps"] or got.get("episodes") != episodes:
+                    model = ActorCritic(PolicyConfig(**state["cfg"]["policy"]))
+                    model.load_state_dict(state["model"])
+                    model.eval()
+                    got = dict(env_steps=state["env_steps"], episodes=episodes, per_n={})
+                    for n in blocks:
+                        r = run_episodes(model, venv, TaskConfig(n_choices=(n,), gap_range=hard_range(n)),
+                                         episodes, seed=n)
+                        got["per_n"][str(n)] = sum(ok for _, ok in r["outcomes"])
+                    cache.write_text(json.dumps(got))
+                out[(v, s)] = got
+    return out
+
+
+def plot(tag, blocks, gaps, seeds, a, finals=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     panels = [("eval", n) for n in blocks] + [("train", n) for n in blocks]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.5))
     head = (["| variant | seeds | env steps |"] + [f" eval N={n} (hard) |" for n in blocks]
-            + [f" training episodes N={n} |" for n in blocks])
-    table = ["".join(head), "|" + "---|" * (3 + 2 * len(blocks))]
+            + [f" training episodes N={n} |" for n in blocks]
+            + ([f" final weights N={n}, {a.final_eval} per seed |" for n in blocks] if finals else []))
+    table = ["".join(head), "|" + "---|" * (3 + (3 if finals else 2) * len(blocks))]
     for v in VARIANTS:
         final, train, steps = {n: [] for n in blocks}, {n: [] for n in blocks}, 0
         for s in seeds:
@@ -78,7 +115,7 @@ def plot(tag, blocks, gaps, seeds, a):
             ev = [x for x in every if x.get(f"eval_hard_{blocks[0]}")]
             if not ev:
                 continue
-            steps = max(steps, int(float(ev[-1]["env_steps"])))
+            steps = max(steps, int(float(every[-1]["env_steps"])))
             style = dict(color=f"C{list(VARIANTS).index(v)}", alpha=1.0 if s == seeds[0] else 0.55,
                          ls="-" if s == seeds[0] else "--", label=f"{v} s{s}")
             for ax, (kind, n) in zip(axes, panels):
@@ -93,6 +130,8 @@ def plot(tag, blocks, gaps, seeds, a):
         if final[blocks[0]]:
             cells = [f"{sum(final[n]) / len(final[n]):.3f} ({', '.join(f'{x:.2f}' for x in final[n])})" for n in blocks]
             cells += [f"{sum(train[n]) / len(train[n]):.3f}" for n in blocks]
+            if finals:
+                cells += [final_cell(finals, v, seeds, n) for n in blocks]
             table.append(f"| {v} | {len(final[blocks[0]])} | {steps} | " + " | ".join(cells) + " |")
     for ax, (kind, n) in zip(axes, panels):
         ax.set_title(f"N = {n}: " + ("evaluation, hard gaps" if kind == "eval" else "training episodes"), fontsize=9)
@@ -107,10 +146,24 @@ def plot(tag, blocks, gaps, seeds, a):
                + ("hard gaps only" if gaps == "hard" else "gap curriculum as the reference trains") + "\n\n"
                f"Evaluation: argmax, no restarts, hard gap range, {a.eval_episodes} episodes per N every "
                f"{a.eval_every} iterations; the final figure is the mean of the last 3 evaluations, per seed in "
-               "brackets. Training episodes: success of the last 10 iterations (restarts included).\n\n"
+               "brackets. Training episodes: success of the last 10 iterations (restarts included)."
+               + (f" Final weights: each run's last weights, {a.final_eval} hard-gap episodes per N and seed "
+                  "(cell eval's seeds), pooled over the seeds with a 95 % Wilson interval, successes per seed "
+                  "in brackets." if finals else "") + "\n\n"
                + "\n".join(table) + f"\n\n![curves]({png.name})\n")
     write_section(tag, section)
     print("\n".join(table))
+
+
+def final_cell(finals, v, seeds, n):
+    from cell.designer.evaluate import wilson
+    got = [finals[(v, s)] for s in seeds if (v, s) in finals]
+    k = [g["per_n"][str(n)] for g in got]
+    m = sum(g["episodes"] for g in got)
+    if not m:
+        return "-"
+    lo, hi = wilson(sum(k), m)
+    return f"{sum(k) / m:.3f} ({lo:.2f}-{hi:.2f}; {', '.join(map(str, k))})"
 
 
 def write_section(tag, section):
@@ -136,13 +189,16 @@ def main():
     p.add_argument("--eval-episodes", type=int, default=32, help="per N")
     p.add_argument("--parallel", type=int, default=1, choices=[1, 2], help="trainings at once")
     p.add_argument("--plot-only", action="store_true")
+    p.add_argument("--final-eval", type=int, default=0, metavar="EPISODES",
+                   help="also evaluate each run's last weights on this many hard-gap episodes per N")
     a = p.parse_args()
     blocks = [int(n) for n in a.blocks.split(",")]
     seeds = [int(s) for s in a.seeds.split(",")]
     tag = task_tag(blocks, a.gaps)
     if not a.plot_only:
         sweep(tag, blocks, a.gaps, seeds, a.steps, a)
-    plot(tag, blocks, a.gaps, seeds, a)
+    finals = final_eval(tag, blocks, seeds, a.final_eval) if a.final_eval else None
+    plot(tag, blocks, a.gaps, seeds, a, finals)
 
 
 if __name__ == "__main__":
