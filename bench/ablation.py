@@ -85,7 +85,7 @@ def final_eval(tag, blocks, seeds, episodes):
                 state = torch.load(ck, weights_only=False, map_location="cpu")
                 got = json.loads(cache.read_text()) if cache.exists() else {}
                 if got.get("env_steps") != state["env_steps"] or got.get("episodes") != episodes:
-                    model = ActorCritic(PolicyConfig(**state["cfg"]["policy"]))
+                    model = ActorCritic(PolicyConfig.from_dict(state["cfg"]["policy"]))
                     model.load_state_dict(state["model"])
                     model.eval()
                     got = dict(env_steps=state["env_steps"], episodes=episodes, per_n={})
