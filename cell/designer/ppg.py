@@ -56,6 +56,10 @@ class TrainConfig:
     pmr_capacity: int = 100_000
     pmr_top_fraction: float = 0.1
     dispatch_fraction: float = 1920 / 65536
+    # transitions between full PMR priority recomputes (the reference: one iteration of 65,536).
+    # In between, each iteration dispatches the next slice of the order fixed at the last
+    # recompute; 0 recomputes every iteration.
+    pmr_recompute_every: int = 65_536
     n_choices: tuple = (3, 5, 7)
     curriculum: bool = True
     hard_only: bool = False              # every task from the hard gap range of its N (ablations)
@@ -104,6 +108,7 @@ class Trainer:
             self._load_recordings(cfg.recordings)
         self.recent = {n: collections.deque(maxlen=100) for n in cfg.n_choices}
         self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
+        self.dispatch_queue: list = []       # states ranked at the last recompute, not yet sent
         self.iter = 0
         self.env_steps = 0
         self.train_seconds = 0.0
@@ -332,16 +337,22 @@ class Trainer:
         ins = st.insert_batch(states, obs, nobs, flat("raw_rew"), mask, flat("act"), flat("oor"),
                               flat("sky"), flat("gap"), flat("n"), pr, self.iter,
                               top_fraction=cfg.pmr_top_fraction, successes=flat("succ_t"))
-        # priorities go stale as the value function moves: recompute all of them
-        st.recompute(self._values, cfg.gamma)
         k = max(cfg.n_envs, int(round(cfg.dispatch_fraction * cfg.batch)))
-        top = st.top(k, self.rng)
+        stats["pmr_recomputed"] = 0
+        if not self.dispatch_queue:
+            # priorities go stale as the value function moves: recompute all of them, then
+            # rank enough states for the iterations until the next recompute
+            st.recompute(self._values, cfg.gamma)
+            per = max(1, -(-cfg.pmr_recompute_every // cfg.batch)) if cfg.pmr_recompute_every else 1
+            self.dispatch_queue = [_unpad(s) for s in st.top(k * per, self.rng).states]
+            stats["pmr_recomputed"] = 1
+        send, self.dispatch_queue = self.dispatch_queue[:k], self.dispatch_queue[k:]
         self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
-        for j, s in enumerate(top.states):
-            self.fifo[j % cfg.n_envs].append(_unpad(s))
+        for j, s in enumerate(send):
+            self.fifo[j % cfg.n_envs].append(s)
         q = st.priority_quantiles()
         stats.update(pmr_size=len(st), pmr_new=ins.get("new", 0), pmr_p50=q["p50"], pmr_p90=q["p90"],
-                     pmr_max=q["max"], pmr_dispatched=len(top.states))
+                     pmr_max=q["max"], pmr_dispatched=len(send))
         return stats
 
     # -- curriculum (FACTS §6) -------------------------------------------------------------------
@@ -375,7 +386,9 @@ class Trainer:
                     recent={n: list(d) for n, d in self.recent.items()},
                     fifo=[list(f) for f in self.fifo], rng=self.rng.bit_generator.state,
                     torch_rng=torch.get_rng_state(), env_rng=self.venv.get_rng_states() if self.venv else None,
-                    store_rng=self.store.rng.bit_generator.state)
+                    store_rng=self.store.rng.bit_generator.state,
+                    # a trimmed store is a new store: let the resumed run rank it afresh
+                    dispatch_queue=list(self.dispatch_queue) if pmr_items is None else [])
 
     def save_checkpoint(self, path: Path, pmr_items: int | None = None):
         """Weights, optimisers, counters, curriculum, RNGs (torch file without pickled code
@@ -401,6 +414,7 @@ class Trainer:
         self.hard_ratio = {int(k): v for k, v in s["hard_ratio"].items()}
         self.recent = {int(n): collections.deque(d, maxlen=100) for n, d in s["recent"].items()}
         self.fifo = [collections.deque(f) for f in s["fifo"]]
+        self.dispatch_queue = list(s.get("dispatch_queue", []))   # older checkpoints: recompute next
         self.rng.bit_generator.state = s["rng"]
         torch.set_rng_state(s["torch_rng"])
         if self.venv:

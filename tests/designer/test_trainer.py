@@ -59,6 +59,31 @@ def test_pmr_restarts_and_time_limit_bootstrap(tmp_path):
         t.close()
 
 
+def test_priorities_are_recomputed_once_per_pmr_recompute_every_transitions(tmp_path):
+    """Between full recomputes each iteration restarts from the next states of the order
+    fixed at the last recompute, as the reference does within one 65,536-step iteration."""
+    t = Trainer(tiny(pmr="td", pmr_top_fraction=0.5, pmr_recompute_every=360), tmp_path)  # 3 iterations
+    calls = []
+    real = t.store.recompute
+    t.store.recompute = lambda *a, **kw: (calls.append(t.iter), real(*a, **kw))[1]
+    t.open_envs()
+    try:
+        flags, sent, queued = [], [], []
+        for _ in range(4):
+            queued.append([s.copy() for s in t.dispatch_queue])
+            flags.append(t.iteration()["pmr_recomputed"])
+            sent.append([s for f in t.fifo for s in f])
+    finally:
+        t.close()
+    assert flags == [1, 0, 0, 1] and calls == [0, 3]
+    k = len(sent[0])
+    assert k == 4 and len(queued[1]) == 2 * k                 # ranked for three iterations
+    for i in (1, 2):                                          # sent in the ranked order
+        assert all(np.array_equal(a, b) for a, b in zip(sorted(sent[i], key=lambda s: s.tobytes()),
+                                                       sorted(queued[i][:k], key=lambda s: s.tobytes())))
+    assert len(t.dispatch_queue) == 2 * k                     # ranked afresh at the 4th
+
+
 def test_policy_folder_round_trip_and_refusals(tmp_path, capsys):
     m = ActorCritic()
     save_policy(tmp_path / "p", m, dict(name="p"))
