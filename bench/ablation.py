@@ -67,6 +67,7 @@ def final_eval(tag, blocks, seeds, episodes):
     """Each run's last weights, argmax on the hard range, `episodes` per N with cell eval's
     seeds (disjoint from training's and from the in-run evaluations'): a tighter figure than
     the in-run evaluations of a policy still moving. Cached in runs/NAME/final-eval.json."""
+    import contextlib
     import json
     import os
     import torch
@@ -74,8 +75,8 @@ def final_eval(tag, blocks, seeds, episodes):
     from cell.designer.policy import ActorCritic, PolicyConfig
     from cell.designer.vec_env import VecEnv
     from cell.tasks import TaskConfig, hard_range
-    out = {}
-    with VecEnv(min(16, episodes), os.cpu_count()) as venv:
+    out, venv = {}, None
+    with contextlib.ExitStack() as stack:   # envs only when something is not cached
         for v in VARIANTS:
             for s in seeds:
                 run = ROOT / "runs" / f"ablation-{tag}-{v}-s{s}"
@@ -88,6 +89,7 @@ def final_eval(tag, blocks, seeds, episodes):
                     model = ActorCritic(PolicyConfig.from_dict(state["cfg"]["policy"]))
                     model.load_state_dict(state["model"])
                     model.eval()
+                    venv = venv or stack.enter_context(VecEnv(min(16, episodes), os.cpu_count()))
                     got = dict(env_steps=state["env_steps"], episodes=episodes, per_n={})
                     for n in blocks:
                         r = run_episodes(model, venv, TaskConfig(n_choices=(n,), gap_range=hard_range(n)),
