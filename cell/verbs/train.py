@@ -26,6 +26,9 @@ def add_args(p):
     p.add_argument("--steps-per-iter", type=int, default=120, help="per env, a multiple of 30")
     p.add_argument("--minibatch", type=int, default=2048)
     p.add_argument("--pmr", choices=["td", "uniform", "aux", "none"], default="td")
+    p.add_argument("--pmr-recompute-every", type=int, default=65_536, metavar="STEPS",
+                   help="env steps between full PMR priority recomputes (default 65536, the reference's "
+                        "iteration; 0: after every iteration)")
     p.add_argument("--no-aux", action="store_true", help="disable the inverse-dynamics loss")
     p.add_argument("--blocks-choices", default="3,5,7", help="N drawn uniformly from these")
     p.add_argument("--gap-hard", action="store_true", help="train only on the hard gap range of each N")
@@ -77,10 +80,12 @@ def _config_from_args(args):
         raise UsageError(str(e)) from None
     if not 0 <= args.mix <= 1:
         raise UsageError(f"--mix: a probability in [0, 1], got {args.mix}")
+    if args.pmr_recompute_every < 0:
+        raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
     return TrainConfig(low_level=args.low_level, release_sigma=sigma, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
-                       aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
+                       pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, device=args.device or "cpu",
                        threads=args.threads or 0, policy=pcfg.to_dict())

@@ -163,9 +163,9 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     run = tmp_path / "r"
     common = ["--steps", "120", "--quiet", "--eval-every", "0"]
     assert main(["train", "--run", str(run), "--envs", "4", "--workers", "2", "--steps-per-iter", "30",
-                 "--minibatch", "60", *common]) == 0
+                 "--minibatch", "60", "--pmr-recompute-every", "240", *common]) == 0
     first = json.loads((run / "config.json").read_text())
-    assert first["threads"] == 0 and first["device"] == "cpu"
+    assert first["threads"] == 0 and first["device"] == "cpu" and first["pmr_recompute_every"] == 240
     assert main(["train", "--resume", str(run), "--threads", "1", "--steps", "240", "--quiet"]) == 0
     second = json.loads((run / "config.json").read_text())
     assert second["threads"] == 1
@@ -174,5 +174,6 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     capsys.readouterr()
     assert main(["train", "--resume", str(run), "--threads", "-1", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "x"), "--device", "tpu", "--quiet"]) == 2
+    assert main(["train", "--run", str(tmp_path / "y"), "--pmr-recompute-every", "-5", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("cell: error: --") for line in err)
+    assert len(err) == 3 and all(line.startswith("cell: error: --") for line in err)
