@@ -25,13 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cell.designer.evaluate import run_episodes  # noqa: E402
-from cell.designer.policy_file import CARD, WEIGHTS, load_policy  # noqa: E402
+from cell.designer.policy_file import CARD, WEIGHTS, PolicyError, load_policy  # noqa: E402
 from cell.designer.vec_env import VecEnv  # noqa: E402
 from cell.tasks import TaskConfig  # noqa: E402
 
 
 def committed_versions(folder: Path, into: Path) -> list[tuple[str, Path]]:
     """(commit, folder) for every commit that changed the folder's weights, oldest first."""
+    if not folder.resolve().is_relative_to(ROOT):
+        raise ValueError("--history needs a policy folder inside this repository")
     rel = folder.resolve().relative_to(ROOT)
     out = subprocess.run(["git", "log", "--reverse", "--format=%h", "--", str(rel / WEIGHTS)],
                          cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
@@ -92,6 +94,14 @@ def main(argv=None) -> int:
         print("frontier: --edges must increase (two or more) and --episodes be positive", file=sys.stderr)
         return 2
     rows = []
+    try:
+        return _run(a, blocks, edges, rows)
+    except (PolicyError, OSError, ValueError, KeyError, subprocess.CalledProcessError) as e:
+        print(f"frontier: {a.policy if not a.checkpoint else a.checkpoint}: {e}".splitlines()[0], file=sys.stderr)
+        return 2
+
+
+def _run(a, blocks, edges, rows) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folders = committed_versions(Path(a.policy), Path(tmp)) if a.history else []
         folders.append(("working tree", Path(a.policy)))
