@@ -70,9 +70,8 @@ def final_eval(tag, blocks, seeds, episodes):
     import contextlib
     import json
     import os
-    import torch
     from cell.designer.evaluate import run_episodes
-    from cell.designer.policy import ActorCritic, PolicyConfig
+    from cell.designer.policy_file import policy_from_checkpoint
     from cell.designer.vec_env import VecEnv
     from cell.tasks import TaskConfig, hard_range
     out, venv = {}, None
@@ -83,12 +82,9 @@ def final_eval(tag, blocks, seeds, episodes):
                 cache, ck = run / "final-eval.json", run / "checkpoint" / "trainer.pt"
                 if not ck.exists():
                     continue
-                state = torch.load(ck, weights_only=False, map_location="cpu")
+                model, state = policy_from_checkpoint(ck)
                 got = json.loads(cache.read_text()) if cache.exists() else {}
                 if got.get("env_steps") != state["env_steps"] or got.get("episodes") != episodes:
-                    model = ActorCritic(PolicyConfig.from_dict(state["cfg"]["policy"]))
-                    model.load_state_dict(state["model"])
-                    model.eval()
                     venv = venv or stack.enter_context(VecEnv(min(16, episodes), os.cpu_count()))
                     got = dict(env_steps=state["env_steps"], episodes=episodes, per_n={})
                     for n in blocks:

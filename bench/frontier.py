@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cell.designer.evaluate import run_episodes  # noqa: E402
-from cell.designer.policy_file import CARD, WEIGHTS, PolicyError, load_policy  # noqa: E402
+from cell.designer.policy_file import CARD, WEIGHTS, PolicyError, load_policy, policy_from_checkpoint  # noqa: E402
 from cell.designer.vec_env import VecEnv  # noqa: E402
 from cell.tasks import TaskConfig  # noqa: E402
 
@@ -55,12 +55,8 @@ def load_folder(folder: Path):
 
 
 def load_checkpoint(path: Path):
-    import torch
-    from cell.designer.policy import ActorCritic, PolicyConfig
-    s = torch.load(path, weights_only=False, map_location="cpu")
-    model = ActorCritic(PolicyConfig.from_dict(s["cfg"]["policy"]))
-    model.load_state_dict(s["model"])
-    return model.eval(), s["env_steps"], s["iter"]
+    model, state = policy_from_checkpoint(path)
+    return model, state["env_steps"], state["iter"]
 
 
 def frontier(model, venv, blocks, edges, episodes, seed=0) -> dict:
@@ -93,18 +89,20 @@ def main(argv=None) -> int:
     if len(edges) < 2 or any(b <= x for x, b in zip(edges, edges[1:])) or a.episodes < 1:
         print("frontier: --edges must increase (two or more) and --episodes be positive", file=sys.stderr)
         return 2
-    rows = []
     try:
-        return _run(a, blocks, edges, rows)
+        return _run(a, blocks, edges, argv)
     except (PolicyError, OSError, ValueError, KeyError, subprocess.CalledProcessError) as e:
         print(f"frontier: {a.policy if not a.checkpoint else a.checkpoint}: {e}".splitlines()[0], file=sys.stderr)
         return 2
 
 
-def _run(a, blocks, edges, rows) -> int:
+def _run(a, blocks, edges, argv) -> int:
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folders = committed_versions(Path(a.policy), Path(tmp)) if a.history else []
-        folders.append(("working tree", Path(a.policy)))
+        here = Path(a.policy)
+        if not folders or (folders[-1][1] / WEIGHTS).read_bytes() != (here / WEIGHTS).read_bytes():
+            folders.append(("working tree", here))      # only when it differs from the last commit
         if a.checkpoint:
             folders.append(("checkpoint", Path(a.checkpoint)))
         venv = VecEnv(a.envs, a.workers, TaskConfig(n_choices=(blocks[0],)), "fast", 0)

@@ -99,6 +99,16 @@ def read_card(folder) -> dict:
     return card
 
 
+def policy_from_checkpoint(path):
+    """A trainer checkpoint's policy (runs/RUN/checkpoint/trainer.pt) -> (ActorCritic in eval
+    mode, the checkpoint's dict: counters such as `env_steps` and `iter`)."""
+    import torch
+    state = torch.load(path, weights_only=False, map_location="cpu")
+    model = ActorCritic(PolicyConfig.from_dict(state["cfg"]["policy"]))
+    model.load_state_dict(state["model"])
+    return model.eval(), state
+
+
 def load_policy(folder, with_aux: bool = False):
     """-> (ActorCritic in eval mode, card[, InverseDynamics])."""
     from safetensors import SafetensorError
