@@ -85,7 +85,9 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
     from .designer.policy_file import load_policy
     from .recorder import Recorder
     # validated in full before anything is recorded or moved
-    card = load_policy(policy)[1] if designer == "policy" else {"name": "scripted"}
+    if designer not in ("policy", "search", "scripted"):
+        raise ValueError(f"designer: policy, search or scripted, got {designer!r}")
+    card = load_policy(policy)[1] if designer != "scripted" else {"name": "scripted"}
     hw = scene_source = None
     if arm == "xarm":
         hw, scene_source = _connect_xarm(ip, low_level, serve_local, config, speed, yes)
@@ -106,7 +108,7 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             services.append(PlannerService(bus, low_level=low_level, seed=seed))
         if "designer" in serve_local:
             services.append(DesignerService(bus, policy, scripted=(designer == "scripted"), search_k=search,
-                                            search_budget=budget, seed=seed))
+                                            search_budget=budget, seed=seed, scripted_anchor=(designer == "search")))
         if video and "twin" in serve_local:
             twin.start_video(video)
         ctl = Controller(bus, display=display, max_steps=max_steps)

@@ -42,7 +42,7 @@ class DesignerService:
     """Serves rpc/design with a learned policy (`policy` folder) or the scripted baseline."""
 
     def __init__(self, bus, policy: str | None = None, scripted: bool = False, search_k: int = 1,
-                 search_budget: float = 30.0, seed: int = 0, feasible=None):
+                 search_budget: float = 30.0, seed: int = 0, feasible=None, scripted_anchor: bool = False):
         from .designer.designer import Designer
         self.bus = bus
         self.scripted = scripted
@@ -51,7 +51,7 @@ class DesignerService:
         if not scripted and search_k > 1:
             from .designer.search import Search
             self.search = Search(self.designer.model, k=search_k, budget_s=search_budget, seed=seed,
-                                 feasible=feasible)
+                                 feasible=feasible, scripted=scripted_anchor)
         self._loop = None
         bus.serve(RPC_DESIGN, self.design)
         bus.declare_alive("designer")
@@ -81,12 +81,13 @@ class DesignerService:
             # scene will not change by itself, so asking again until the step limit is idle time.
             return instruction_of(p, scene, step, "scripted", final=p is None)
         if self.search is not None:
-            from .designer.env import decode
+            from .designer.search import as_placement
             a, info = self.search.step(scene, step)
             if step and info.get("replanned"):
                 self._log("info", f"re-design at step {step}: the scene is not the one predicted, "
                                   f"searched afresh ({info.get('sims', 0)} simulations)")
-            return instruction_of(decode(a), scene, step, f"search-k{self.search.k}")
+            tag = f"search-k{self.search.k}" + ("+scripted" if self.search.scripted else "")
+            return instruction_of(as_placement(a), scene, step, f"{tag} ({info.get('source')})")
         return instruction_of(self.designer.propose(scene), scene, step, "policy")
 
 

@@ -12,9 +12,10 @@ import numpy as np
 def add_args(p):
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0, help="evaluation seeds: EVAL_SEED_BASE + seed + k")
-    p.add_argument("--designer", choices=["scripted", "policy"], default="scripted")
+    p.add_argument("--designer", choices=["scripted", "policy", "search"], default="scripted",
+                   help="search: what `cell build` runs by default (policy + scripted anchors + K proposals)")
     p.add_argument("--policy", default=None)
-    p.add_argument("--search", type=int, default=1)
+    p.add_argument("--search", type=int, default=None, help="K (default 16 with --designer search, else 1)")
     p.add_argument("--low-level", choices=["motion", "teleport"], default="motion")
     p.add_argument("--ground-truth", action="store_true")
     p.add_argument("--json", action="store_true")
@@ -25,6 +26,11 @@ def run(args) -> int:
     from ..designer.evaluate import EVAL_SEED_BASE, wilson
     from ..paths import DEFAULT_TELEPORT_POLICY
     from ..tasks import HEADLINE, TaskConfig, task_from_seed
+    from ..errors import UsageError
+    if args.search is None:
+        args.search = 16 if args.designer == "search" else 1
+    if args.search < 1 or (args.designer == "search" and args.search < 2):
+        raise UsageError(f"--search: K >= 1 (>= 2 with --designer search), got {args.search}")
     cfg = TaskConfig(n_choices=(HEADLINE["n_blocks"],), gap_range=HEADLINE["gap_range"])
     rows = []
     for k in range(args.episodes):

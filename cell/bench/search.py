@@ -10,7 +10,8 @@ verdict at step 30). Standing sequences are also replayed open loop under the RE
 settle schedule (the `cell build` twin) as a transfer check.
 
 Rows: the open-loop policy (argmax, K=1, baseline a = search K=1), the search for each K,
-the scripted designer (b) and its plan snapped to the action bins, random instructions with
+the search with the largest K anchored on the scripted plan as well (what `cell build` runs
+by default; its scripted placements are continuous), the scripted designer (b) and its plan snapped to the action bins, random instructions with
 the search's budget (c), and the expensive offline search (d) on a subset, the ceiling: a
 task is solvable when (d) or any row solves it.
 """
@@ -65,6 +66,9 @@ def variants(args) -> list:
     out = [("open loop (a), K=1", dict(kind="open"))]
     out += [(f"search K={k}" + (f" B={args.beam}" if args.beam > 1 else ""),
              dict(kind="search", k=k, beam=args.beam, budget=args.budget)) for k in ks if k > 1]
+    # what `cell build` runs by default: the search anchored on the policy and the scripted plan
+    out += [(f"search K={max(ks)} + scripted plan (build default)",
+             dict(kind="search", k=max(ks), beam=args.beam, budget=args.budget, scripted=True))]
     out += [("scripted (b)", dict(kind="scripted")), ("scripted, snapped to bins", dict(kind="scripted_q"))]
     out += [(f"random K={k} (c)", dict(kind="random", k=k, beam=args.beam, budget=args.budget)) for k in rks]
     return out
@@ -101,7 +105,8 @@ def _designer(name, spec):
         if kind == "open":
             d = baselines.open_loop(m, seed=seed, horizon=h)
         elif kind == "search":
-            d = Search(m, k=spec["k"], beam=spec["beam"], budget_s=spec["budget"], workers=0, seed=seed, horizon=h)
+            d = Search(m, k=spec["k"], beam=spec["beam"], budget_s=spec["budget"], workers=0, seed=seed, horizon=h,
+                       scripted=spec.get("scripted", False))
         elif kind == "random":
             d = baselines.random_search(m, spec["k"], budget_s=spec["budget"], seed=seed, beam=spec["beam"], horizon=h)
         elif kind == "scripted":

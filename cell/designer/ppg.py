@@ -71,6 +71,10 @@ class TrainConfig:
     checkpoint_every_s: float = 300.0
     recordings: str | None = None        # folder of .mcap runs to learn from (offline retraining)
     mix: float = 0.5                     # probability of a recorded task at a fresh reset
+    # probability that a fresh reset starts from a scripted partial bridge instead (demos.py;
+    # a departure from the paper, 0 = the paper's rho_0); the pool: demo_tasks scripted builds
+    demo_rate: float = 0.0
+    demo_tasks: int = 600
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -106,6 +110,10 @@ class Trainer:
         self.recorded = None
         if cfg.recordings:
             self._load_recordings(cfg.recordings)
+        self.demos: list = []
+        if cfg.demo_rate > 0:
+            from .demos import demo_states
+            self.demos, self.demo_summary = demo_states(cfg.demo_tasks, cfg.seed)
         self.recent = {n: collections.deque(maxlen=100) for n in cfg.n_choices}
         self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
         self.dispatch_queue: list = []       # states ranked at the last recompute, not yet sent
@@ -205,15 +213,20 @@ class Trainer:
         if cfg.low_level == "mixed":    # FACTS §7: motion with probability = current success for that N
             self.venv.set_motion_prob({n: float(np.mean(d)) if d else 0.0 for n, d in self.recent.items()})
         episodes = collections.defaultdict(list)
-        restarts = 0
+        restarts, demo_starts, demo_outcomes = 0, 0, []
         for t in range(S):
             if t % HORIZON == 0:                               # every env starts a new episode
-                starts = []
+                starts, demo = [], np.zeros(E, bool)
                 for e in range(E):
                     use = self.fifo[e] and self.rng.random() < cfg.restart_rate
+                    if not use and self.demos and self.rng.random() < cfg.demo_rate:
+                        starts.append(self.demos[int(self.rng.integers(len(self.demos)))])
+                        demo[e] = True
+                        continue
                     starts.append(self.fifo[e].popleft() if use else None)
                 obs, cur_states, ns, restarted = self.venv.reset(starts)
-                restarts += sum(s is not None for s in starts)
+                restarts += sum(s is not None for s in starts) - int(demo.sum())
+                demo_starts += int(demo.sum())
                 succ_prev = np.zeros(E, bool)
                 gaps = np.array([_gap(s) for s in cur_states], np.float32)
             with torch.no_grad():
@@ -226,6 +239,7 @@ class Trainer:
                 for e in range(E):
                     if not restarted[e]:
                         episodes[int(ns[e])].append(bool(succ[e]))
+                demo_outcomes += [bool(succ[e]) for e in range(E) if demo[e]]
             for k, x in (("obs", obs), ("next_obs", nobs), ("act", acts), ("logp", lp.cpu().numpy()),
                          ("val", v.cpu().numpy()), ("rew", rew), ("done", trunc.astype(np.float32)),
                          ("succ_t", succ_prev), ("succ", succ), ("gap", gaps), ("n", ns),
@@ -242,6 +256,9 @@ class Trainer:
             self.recent.setdefault(n, collections.deque(maxlen=100)).extend(outcomes)
         buf["episode_success"] = {n: float(np.mean(o)) for n, o in episodes.items()}
         buf["restart_fraction"] = restarts / (E * S / HORIZON)
+        if self.demos:
+            buf["demo_fraction"] = demo_starts / (E * S / HORIZON)
+            buf["demo_success"] = float(np.mean(demo_outcomes)) if demo_outcomes else float("nan")
         return buf
 
     # -- GAE with bootstrapped time limits ----------------------------------------------------
@@ -325,7 +342,8 @@ class Trainer:
     def pmr_hook(self, roll) -> dict:
         cfg, st = self.cfg, self.store
         stats = dict(restart_fraction=roll["restart_fraction"],
-                     **{f"success_{n}": s for n, s in roll["episode_success"].items()})
+                     **{f"success_{n}": s for n, s in roll["episode_success"].items()},
+                     **{k: roll[k] for k in ("demo_fraction", "demo_success") if k in roll})
         if cfg.pmr == "none":
             return stats
         flat = lambda k: roll[k].reshape((-1,) + roll[k].shape[2:])

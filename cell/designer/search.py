@@ -20,7 +20,10 @@ feasible; if nothing is feasible the no-op is simulated and kept).
 Before searching, `design()` simulates the policy's own argmax rollout (the "anchor", the
 open-loop policy of the paper, at most `horizon` simulations). If it builds a bridge, that
 sequence is returned: search with k > 1 is therefore never worse than k = 1 in the twin,
-task by task, whatever the budget. The anchor is always completed; the budget
+task by task, whatever the budget. With `scripted=True` (what `cell build` runs by default)
+a second anchor follows when the first fails: the scripted geometric designer's closed loop
+(`scripted.ClosedLoop`, layout fixed at step 0, continued from the state searched), its
+placements continuous; a search with it is never worse than the scripted designer either. The anchor is always completed; the budget
 (`budget_s`, wall-clock seconds per bridge) bounds the search after it. When the budget
 runs out mid-search, the remaining depths are expanded with the first candidate only
 (one simulation per step) and `info['budget_exhausted']` says so.
@@ -268,7 +271,7 @@ class Search:
     def __init__(self, model, k: int = 16, beam: int = 1, budget_s: float | None = 30.0,
                  workers: int | None = None, seed: int = 0, feasible=None, proposer: str = "policy",
                  temperature: float = 1.0, horizon: int = HORIZON, anchor: bool | None = None,
-                 max_draws: int = 8):
+                 max_draws: int = 8, scripted: bool = False, joint_gap: float | None = None):
         if k < 1 or beam < 1:
             raise ValueError(f"k and beam must be >= 1, got k={k}, beam={beam}")
         if proposer not in ("policy", "random"):
@@ -284,6 +287,8 @@ class Search:
         self.horizon = int(horizon)
         self.anchor = (proposer == "policy") if anchor is None else bool(anchor)
         self.max_draws = max_draws
+        self.scripted, self.joint_gap = bool(scripted), joint_gap
+        self._loop = None                # the scripted closed loop of this bridge (layout from step 0)
         self.max_blocks = model.cfg.max_blocks if model is not None else MAX_BLOCKS
         workers = (os.cpu_count() or 1) if workers is None else int(workers)
         self.sim = SimPool(workers) if workers >= 2 else LocalSim()
@@ -457,6 +462,24 @@ class Search:
                 break
         return nd
 
+    def _scripted_rollout(self, root: Node, t0: int) -> Node:
+        """The scripted designer's closed loop from `root`, simulated step by step. Its layout
+        is the one chosen at step 0 of this bridge; a copy of that loop continues from here."""
+        import copy
+        from .scripted import ClosedLoop
+        if t0 == 0 or self._loop is None:
+            self._loop = ClosedLoop(scene_from_state(root.state)[0], self.joint_gap)
+        loop, nd = copy.deepcopy(self._loop), root
+        for t in range(t0, self.horizon):
+            p, _ = loop.next(scene_from_state(nd.state)[0])
+            if p is None or not self._is_feasible(nd, p):
+                break                                     # it has nothing (more) it can do
+            (o,), _ = self._run([(nd.state, p)])
+            nd = Node(o.state, o.obs, nd.actions + (p,), nd.states + (nd.state,), o.success)
+            if o.success:
+                break
+        return nd
+
     # -- public API ---------------------------------------------------------------------------------
     def design(self, x, t0: int = 0, deadline: float | None = None) -> DesignResult:
         """A whole instruction sequence from scene/state `x` (at design step t0), simulated
@@ -469,14 +492,19 @@ class Search:
         state = as_state(x)
         root = Node(state, obs_of_state(state, self.max_blocks))
         info = dict(k=self.k, beam=self.beam, proposer=self.proposer, budget_s=self.budget_s,
-                    budget_exhausted=False, exhausted_at=None, anchor_success=None, source=None,
-                    depths=0, proposed=0, expanded=0)
+                    budget_exhausted=False, exhausted_at=None, anchor_success=None, scripted_success=None,
+                    source=None, depths=0, proposed=0, expanded=0)
         best = None
         if self.anchor:
             anc = self._rollout(root, t0)
             info["anchor_success"] = anc.success
             if anc.success:
                 best, info["source"] = anc, "anchor"
+        if best is None and self.scripted:
+            sc = self._scripted_rollout(root, t0)
+            info["scripted_success"] = sc.success
+            if sc.success:
+                best, info["source"] = sc, "scripted"
         if best is None and not (self.anchor and self.k == 1 and self.beam == 1):
             nodes, k = [root], self.k
             for t in range(t0, self.horizon):
@@ -584,14 +612,19 @@ def dry_run(search: Search, env: DesignEnv, scene: Scene, stop_on_success: bool 
     steps = []
     for t in range(search.horizon):
         a, _ = search.step(env.get_state(), t)
-        _, _, _, info = env.step(a)
-        steps.append(Step(t, a, decode(a), info["success"]))
-        if stop_on_success and info["success"]:
+        o = carry_out(env, a)
+        steps.append(Step(t, a, as_placement(a), o.success))
+        if stop_on_success and o.success:
             break
     return steps
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+def as_placement(instr) -> Placement | None:
+    """A search instruction (action tuple, or a scripted anchor's Placement) -> Placement or None."""
+    return instr if isinstance(instr, Placement) else decode(instr)
+
+
 def _key(instr):
     if isinstance(instr, Placement):
         return ("P", instr.index, round(instr.y, 12), round(instr.z, 12), round(instr.theta, 12))
@@ -609,5 +642,5 @@ def _gumbel_argmax(logits: torch.Tensor, generator) -> torch.Tensor:
     return (logits - torch.log(-torch.log(u))).argmax(-1)
 
 
-__all__ = ["Search", "DesignResult", "evaluate_search", "eval_task_state", "dry_run", "Outcome", "simulate", "carry_out", "restore", "state_of_scene", "obs_of_state",
+__all__ = ["Search", "as_placement", "DesignResult", "evaluate_search", "eval_task_state", "dry_run", "Outcome", "simulate", "carry_out", "restore", "state_of_scene", "obs_of_state",
            "LocalSim", "SimPool", "NOOP"]

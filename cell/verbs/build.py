@@ -23,8 +23,9 @@ def add_args(p):
     p.add_argument("--low-level", choices=["teleport", "motion"], default="motion",
                    help="carry instructions out by motion planning (default) or by teleport")
     p.add_argument("--designer", choices=["auto", "policy", "scripted"], default="auto",
-                   help="auto (default): the learned policy once its measured headline success reaches the "
-                        "scripted baseline's, else the scripted geometric designer")
+                   help="auto (default): search the twin over the policy's proposals, anchored on the "
+                        "policy's rollout and the scripted plan; policy: the search without the scripted "
+                        "anchor; scripted: the scripted geometric designer alone")
     p.add_argument("--search", type=int, default=16, metavar="K",
                    help="simulate K candidate instructions per step in the twin and keep the best "
                         "(default 16; 1 = the paper's open-loop designer)")
@@ -46,36 +47,30 @@ def default_policy(arg) -> str:
     return str(DEFAULT_POLICY if (DEFAULT_POLICY / "policy.json").exists() else DEFAULT_TELEPORT_POLICY)
 
 
-# headline success (7 blocks, gap 0.55-0.75 m, teleport) of the scripted designer, measured
-# by `cell bench search` (docs/search.md): the bar a learned policy must reach to be the default
-SCRIPTED_HEADLINE = 0.90
+DESIGNER_NOTE = dict(
+    search="search K={k} in the twin, anchored on the policy's rollout and the scripted plan",
+    policy="the learned policy (K={k}; K=1 is the paper's open loop)",
+    scripted="the scripted geometric designer")
 
 
-def choose_designer(choice: str, policy: str, explicit: bool) -> str:
-    """auto: the policy once its measured headline success reaches the scripted designer's.
-    A policy named with --policy must load (exit 2 otherwise); a broken default one is
-    passed over for the scripted designer, with a note."""
+def choose_designer(choice: str, policy: str, explicit: bool, search: int) -> str:
+    """auto: the design search over the learned policy's proposals, anchored on the policy's own
+    rollout and on the scripted designer's plan ("search"); with --search 1 the paper's
+    open-loop policy ("policy"). A policy named with --policy must load (exit 2 otherwise); a
+    broken default one is passed over for the scripted designer, with a note."""
     from ..designer.policy_file import load_policy
-    try:
-        card = load_policy(policy)[1] if (explicit or choice == "policy") else None
-    except UsageError:
-        raise
-    if choice != "auto":
+    if explicit or choice == "policy":
+        load_policy(policy)               # a policy asked for by name must load: exit 2 if not
+    if choice == "scripted":
         return choice
-    if card is None:
-        try:
-            card = load_policy(policy)[1]
-        except UsageError as e:
-            print(f"designer: scripted ({e})")
-            return "scripted"
-    ev = card.get("evaluation", {}).get("headline", {}).get("success_rate")
-    if ev is None:
-        ev = card.get("evaluation", {}).get("during_training", {}).get("eval_hard_7", 0.0)
-    if ev >= SCRIPTED_HEADLINE:
+    try:
+        load_policy(policy)
+    except UsageError as e:
+        print(f"designer: scripted ({e})")
+        return "scripted"
+    if choice == "policy" or search == 1:
         return "policy"
-    print(f"designer: scripted baseline (policy {card.get('name', policy)} reaches {ev:.2f} on the headline "
-          f"distribution, the scripted designer {SCRIPTED_HEADLINE:.2f}; --designer policy to use it anyway)")
-    return "scripted"
+    return "search"
 
 
 def run(args) -> int:
@@ -95,7 +90,9 @@ def run(args) -> int:
     if why:
         raise UsageError(f"materials cannot span the gap: {why} (nothing moved)")
     from ..config import load_config
-    designer = choose_designer(args.designer, default_policy(args.policy), explicit=bool(args.policy))
+    designer = choose_designer(args.designer, default_policy(args.policy), explicit=bool(args.policy),
+                               search=args.search)
+    print(f"designer: {DESIGNER_NOTE[designer].format(k=args.search)}")
     from ..build import run_build
     local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
     result = run_build(scene, policy=default_policy(args.policy), arm=args.arm or "twin", ip=args.ip,

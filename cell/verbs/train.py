@@ -56,6 +56,11 @@ def add_args(p):
     p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "
                    "and the states right before their failures")
     p.add_argument("--mix", type=float, default=0.5, help="share of recorded tasks at fresh resets")
+    p.add_argument("--demo-resets", type=float, default=None, metavar="RATE",
+                   help="probability that a fresh reset starts from a scripted partial bridge (a departure "
+                        "from the paper, default 0; on --resume, overrides the run's)")
+    p.add_argument("--demo-tasks", type=int, default=None, metavar="N",
+                   help="scripted builds in the demonstration pool (default 600)")
     p.add_argument("--max-minutes", type=float, default=0, help="stop after this wall time (0: no limit)")
     p.add_argument("--quiet", action="store_true")
 
@@ -82,13 +87,22 @@ def _config_from_args(args):
         raise UsageError(f"--mix: a probability in [0, 1], got {args.mix}")
     if args.pmr_recompute_every < 0:
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
+    _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
     return TrainConfig(low_level=args.low_level, release_sigma=sigma, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, device=args.device or "cpu",
-                       threads=args.threads or 0, policy=pcfg.to_dict())
+                       threads=args.threads or 0, policy=pcfg.to_dict(), demo_rate=args.demo_resets or 0.0,
+                       demo_tasks=600 if args.demo_tasks is None else args.demo_tasks)
+
+
+def _check_demos(args):
+    if args.demo_resets is not None and not 0 <= args.demo_resets <= 1:
+        raise UsageError(f"--demo-resets: a probability in [0, 1], got {args.demo_resets}")
+    if args.demo_tasks is not None and args.demo_tasks < 1:
+        raise UsageError(f"--demo-tasks: a positive count, got {args.demo_tasks}")
 
 
 def _check_runtime(args):
@@ -134,6 +148,11 @@ def run(args) -> int:
             cfg.device = args.device
         if args.threads is not None:
             cfg.threads = args.threads
+        _check_demos(args)
+        if args.demo_resets is not None:   # changes what the run learns from here on: the card says so
+            cfg.demo_rate = args.demo_resets
+        if args.demo_tasks is not None:
+            cfg.demo_tasks = args.demo_tasks
         run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
     else:
         cfg = _config_from_args(args)
@@ -147,12 +166,18 @@ def run(args) -> int:
     resume_point = Path(args.resume_point) if args.resume_point else (export / "resume" if export else None)
 
     trainer = Trainer(cfg, run_dir, init_policy=init)
+    if trainer.demos:
+        d = trainer.demo_summary
+        print(f"train: demonstration restarts at rate {cfg.demo_rate}: {d['states']} states from "
+              f"{d['built']}/{d['tasks']} standing scripted builds (N {d['ns']})", file=sys.stderr)
     trainer.open_envs(args.backend, args.address)
     if args.resume:
         trainer.load_checkpoint(ck)
     (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     log = ScalarLog(run_dir)
     chunk = dict(start_steps=trainer.env_steps, start=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    if cfg.demo_rate:
+        chunk["demo_rate"] = cfg.demo_rate
     card_chunks = []
     if export and (export / "policy.json").exists():
         try:
@@ -252,5 +277,7 @@ def _progress(trainer, cfg, stats, t0, start_steps):
     succ = " ".join(f"s{n}={stats.get(f'success_{n}', float('nan')):.2f}" for n in cfg.n_choices)
     ev = " ".join(f"e{k[-1]}={v:.2f}" for k, v in stats.items() if k.startswith("eval_hard_"))
     print(f"[{bar:20s}] it {trainer.iter} {trainer.env_steps / 1e6:.2f}M/{cfg.total_steps / 1e6:.0f}M "
-          f"{rate:.0f} st/s ETA {left / 3600:.1f} h | {succ} {ev} pmr {stats.get('pmr_size', 0)} "
+          f"{rate:.0f} st/s ETA {left / 3600:.1f} h | {succ} {ev} "
+          + (f"demo={stats['demo_success']:.2f} " if "demo_success" in stats else "")
+          + f"pmr {stats.get('pmr_size', 0)} "
           f"ent {stats.get('entropy', 0):.2f}", file=sys.stderr, flush=True)

@@ -237,3 +237,30 @@ def test_dry_run_in_a_diverging_twin(model):
     with S.Search(model, k=3, budget_s=5, workers=0, seed=0, horizon=3) as srch:
         steps = S.dry_run(srch, env, scene)
     assert 1 <= len(steps) <= 3 and all(len(st.action) == 4 for st in steps)
+
+
+def test_scripted_anchor_builds_what_the_scripted_designer_builds_and_only_what_it_simulated(model, spy):
+    """`cell build`'s default search: an untrained policy builds nothing, the scripted anchor
+    does; every returned placement was simulated; a diverged state continues the step-0 layout."""
+    from cell.designer.env import Placement
+    from cell.designer.scripted import JOINT_GAP, ClosedLoop
+    from cell.sim_twin.world import scene_from_state
+    s0 = headline_state(11)
+    with S.Search(model, k=1, budget_s=None, workers=0, seed=0, horizon=H) as plain:
+        assert not plain.design(s0).success                    # the policy alone: no bridge
+    with S.Search(model, k=4, budget_s=None, workers=0, seed=0, horizon=H, scripted=True) as srch:
+        r = srch.design(s0)
+        assert r.success and r.info["source"] == "scripted" and r.info["anchor_success"] is False
+        assert all(isinstance(a, Placement) for a in r.actions)
+        for st, a in zip(r.states, r.actions):
+            assert (S.digest(st), S._key(a)) in spy
+        plan = ClosedLoop(scene_from_state(s0)[0], JOINT_GAP).plan
+        assert [a.index for a in r.actions] == [p.index for p in plan][:len(r.actions)]
+        again = srch.design(s0)
+        assert [S._key(a) for a in again.actions] == [S._key(a) for a in r.actions]
+        # mid-build, from a state the search did not predict, it goes on with the same layout
+        mid = r.states[2].copy()
+        mid[-1] = 0.61                                         # another restitution: a new digest
+        a, info = srch.step(mid, 2)
+        assert info["replanned"] and isinstance(a, Placement) and a.index == r.actions[2].index
+        assert (S.digest(mid), S._key(a)) in spy

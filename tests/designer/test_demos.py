@@ -1,0 +1,51 @@
+"""Demonstration restarts: scripted partial bridges as start states (cell/designer/demos.py)."""
+import numpy as np
+
+from cell.cli import main
+from cell.designer.demos import demo_states
+from cell.designer.env import DesignEnv
+from cell.designer.ppg import TrainConfig, Trainer
+
+
+def test_the_pool_is_a_function_of_the_seed_and_holds_unfinished_wide_bridges():
+    a, sa = demo_states(6, seed=3)
+    b, _ = demo_states(6, seed=3)
+    c, _ = demo_states(6, seed=4)
+    assert sa["built"] >= 3 and len(a) == sa["states"] >= 2 * sa["built"] - 1
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not (len(a) == len(c) and all(np.array_equal(x, y) for x, y in zip(a, c)))
+    env = DesignEnv(seed=0)
+    try:
+        for s in a:
+            assert int(round(s[0])) in (5, 7)
+            env.reset(state=s)
+            gap = s[5] - s[2] - 0.2
+            assert gap >= 0.40 - 1e-9
+            assert not env.world.skyline()[1].all()          # a start state is never already a bridge
+    finally:
+        env.world.close()
+
+
+def test_demo_resets_start_fresh_episodes_from_the_pool_and_are_not_counted_as_success(tmp_path):
+    cfg = TrainConfig(n_envs=4, n_workers=2, steps_per_iter=30, minibatch=60, epochs=1, aux_epochs=1,
+                      eval_every=0, restart_rate=0.0, demo_rate=1.0, demo_tasks=4)
+    t = Trainer(cfg, tmp_path)
+    t.open_envs()
+    try:
+        assert t.demos and t.demo_summary["states"] == len(t.demos)
+        roll = t.rollout()
+        assert roll["demo_fraction"] == 1.0 and roll["restart_fraction"] == 0.0
+        assert roll["restarted"].all() and roll["episode_success"] == {}
+        assert set(np.unique(roll["n"])) <= {5, 7}
+        assert 0.0 <= roll["demo_success"] <= 1.0
+    finally:
+        t.close()
+    plain = Trainer(TrainConfig(n_envs=4, n_workers=2, steps_per_iter=30, eval_every=0), tmp_path / "p")
+    assert plain.demos == []
+
+
+def test_bad_demo_arguments_are_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["train", "--run", str(tmp_path / "a"), "--demo-resets", "1.5", "--quiet"]) == 2
+    assert main(["train", "--run", str(tmp_path / "b"), "--demo-tasks", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("cell: error: --demo-") for line in err)
