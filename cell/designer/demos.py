@@ -9,25 +9,39 @@ the state before every step after the first becomes a start state: the policy pr
 finishing bridges whose piers already stand, and the value of those states can then pull
 earlier steps towards them (a reverse curriculum from one demonstration per task).
 
+The same builds give (observation, action) pairs for a behaviour-cloning term
+(`TrainConfig.demo_bc_coef`, every step of every kept build, the first included): the policy is
+shown the piers-first construction it would otherwise have to discover.
+
 Only builds that stand at the end are kept. The pool is a pure function of (seed, tasks, Ns),
 so a resumed run rebuilds the same one instead of storing it.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..tasks import TaskConfig, sample_task
-from .search import as_state
+from .search import as_state, obs_of_state
 
 DEMO_NS = (5, 7)              # the Ns whose hard gap ranges (0.40-0.60, 0.55-0.75 m) need piers
 
 
-def demo_states(n_tasks: int, seed: int = 0, ns=DEMO_NS) -> tuple[list, dict]:
-    """-> (World state vectors, summary). Tasks are drawn from the hard gap range of each N
-    in turn; every state before step 2.. of a standing quantized scripted build is kept."""
+@dataclass
+class DemoPool:
+    states: list            # restart states: World state vectors before step 2.. of each build
+    obs: np.ndarray         # (M, T, D) observations before every step of each build
+    actions: np.ndarray     # (M, 4) the scripted action taken there (the policy's bins)
+    summary: dict
+
+
+def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS) -> DemoPool:
+    """Tasks are drawn from the hard gap range of each N in turn and built by the quantized
+    scripted designer; standing builds are kept."""
     from .baselines import Scripted
     rng = np.random.default_rng([seed, 11])
-    states, built, steps = [], 0, []
+    states, obs, actions, built, steps = [], [], [], 0, []
     with Scripted(quantize=True) as designer:
         for i in range(int(n_tasks)):
             n = ns[i % len(ns)]
@@ -38,5 +52,9 @@ def demo_states(n_tasks: int, seed: int = 0, ns=DEMO_NS) -> tuple[list, dict]:
             built += 1
             steps.append(len(r.states))
             states += [np.asarray(s, np.float64).copy() for s in r.states[1:]]
-    return states, dict(tasks=int(n_tasks), built=built, states=len(states),
-                        mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns))
+            obs += [obs_of_state(np.asarray(s, np.float64)) for s in r.states]
+            actions += [tuple(int(x) for x in a) for a in r.actions]
+    summary = dict(tasks=int(n_tasks), built=built, states=len(states), pairs=len(actions),
+                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns))
+    return DemoPool(states, np.asarray(obs, np.float32).reshape(len(obs), *(obs[0].shape if obs else (0, 0))),
+                    np.asarray(actions, np.int64).reshape(-1, 4), summary)

@@ -75,6 +75,10 @@ class TrainConfig:
     # a departure from the paper, 0 = the paper's rho_0); the pool: demo_tasks scripted builds
     demo_rate: float = 0.0
     demo_tasks: int = 600
+    # weight of a behaviour-cloning term on the same builds' (obs, action) pairs in the policy
+    # phase (-log pi(a_demo | s_demo), demo_bc_batch pairs per minibatch); 0 = none
+    demo_bc_coef: float = 0.0
+    demo_bc_batch: int = 256
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -111,9 +115,14 @@ class Trainer:
         if cfg.recordings:
             self._load_recordings(cfg.recordings)
         self.demos: list = []
-        if cfg.demo_rate > 0:
-            from .demos import demo_states
-            self.demos, self.demo_summary = demo_states(cfg.demo_tasks, cfg.seed)
+        self.demo = None
+        if cfg.demo_rate > 0 or cfg.demo_bc_coef > 0:
+            from .demos import demo_pool
+            self.demo = demo_pool(cfg.demo_tasks, cfg.seed)
+            self.demo_summary = self.demo.summary
+            self.demos = self.demo.states if cfg.demo_rate > 0 else []
+            self.demo_obs = torch.as_tensor(self.demo.obs, device=self.device)
+            self.demo_act = torch.as_tensor(self.demo.actions, device=self.device)
         self.recent = {n: collections.deque(maxlen=100) for n in cfg.n_choices}
         self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
         self.dispatch_queue: list = []       # states ranked at the last recompute, not yet sent
@@ -298,6 +307,12 @@ class Trainer:
                 ratio = torch.exp(logp - logp_old[mb])
                 surr = torch.min(ratio * adv[mb], ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv[mb])
                 loss = -surr.mean() - cfg.ent_coef * ent.mean()     # the value head is not trained here
+                if cfg.demo_bc_coef > 0 and self.demo is not None and len(self.demo_act):
+                    j = torch.as_tensor(self.rng.integers(0, len(self.demo_act), cfg.demo_bc_batch),
+                                        device=self.device)
+                    logp_d, _, _ = self.model.evaluate(self.demo_obs[j], self.demo_act[j])
+                    loss = loss + cfg.demo_bc_coef * (-logp_d.mean())
+                    out["demo_bc_nll"].append(-logp_d.mean().item())
                 self.opt_pi.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)

@@ -59,6 +59,9 @@ def add_args(p):
     p.add_argument("--demo-resets", type=float, default=None, metavar="RATE",
                    help="probability that a fresh reset starts from a scripted partial bridge (a departure "
                         "from the paper, default 0; on --resume, overrides the run's)")
+    p.add_argument("--demo-bc", type=float, default=None, metavar="COEF",
+                   help="weight of behaviour cloning on the scripted builds' actions (a departure from the "
+                        "paper, default 0; on --resume, overrides the run's)")
     p.add_argument("--demo-tasks", type=int, default=None, metavar="N",
                    help="scripted builds in the demonstration pool (default 600)")
     p.add_argument("--max-minutes", type=float, default=0, help="stop after this wall time (0: no limit)")
@@ -95,12 +98,14 @@ def _config_from_args(args):
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, device=args.device or "cpu",
                        threads=args.threads or 0, policy=pcfg.to_dict(), demo_rate=args.demo_resets or 0.0,
-                       demo_tasks=600 if args.demo_tasks is None else args.demo_tasks)
+                       demo_bc_coef=args.demo_bc or 0.0, demo_tasks=600 if args.demo_tasks is None else args.demo_tasks)
 
 
 def _check_demos(args):
     if args.demo_resets is not None and not 0 <= args.demo_resets <= 1:
         raise UsageError(f"--demo-resets: a probability in [0, 1], got {args.demo_resets}")
+    if args.demo_bc is not None and not args.demo_bc >= 0:
+        raise UsageError(f"--demo-bc: a weight >= 0, got {args.demo_bc}")
     if args.demo_tasks is not None and args.demo_tasks < 1:
         raise UsageError(f"--demo-tasks: a positive count, got {args.demo_tasks}")
 
@@ -151,6 +156,8 @@ def run(args) -> int:
         _check_demos(args)
         if args.demo_resets is not None:   # changes what the run learns from here on: the card says so
             cfg.demo_rate = args.demo_resets
+        if args.demo_bc is not None:
+            cfg.demo_bc_coef = args.demo_bc
         if args.demo_tasks is not None:
             cfg.demo_tasks = args.demo_tasks
         run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
@@ -166,18 +173,19 @@ def run(args) -> int:
     resume_point = Path(args.resume_point) if args.resume_point else (export / "resume" if export else None)
 
     trainer = Trainer(cfg, run_dir, init_policy=init)
-    if trainer.demos:
+    if trainer.demo is not None:
         d = trainer.demo_summary
-        print(f"train: demonstration restarts at rate {cfg.demo_rate}: {d['states']} states from "
-              f"{d['built']}/{d['tasks']} standing scripted builds (N {d['ns']})", file=sys.stderr)
+        print(f"train: demonstrations from {d['built']}/{d['tasks']} standing scripted builds (N {d['ns']}): "
+              f"restarts at rate {cfg.demo_rate} from {d['states']} states, behaviour cloning x {cfg.demo_bc_coef} "
+              f"on {d['pairs']} pairs", file=sys.stderr)
     trainer.open_envs(args.backend, args.address)
     if args.resume:
         trainer.load_checkpoint(ck)
     (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     log = ScalarLog(run_dir)
     chunk = dict(start_steps=trainer.env_steps, start=time.strftime("%Y-%m-%dT%H:%M:%S"))
-    if cfg.demo_rate:
-        chunk["demo_rate"] = cfg.demo_rate
+    if cfg.demo_rate or cfg.demo_bc_coef:
+        chunk.update(demo_rate=cfg.demo_rate, demo_bc_coef=cfg.demo_bc_coef)
     card_chunks = []
     if export and (export / "policy.json").exists():
         try:
@@ -279,5 +287,6 @@ def _progress(trainer, cfg, stats, t0, start_steps):
     print(f"[{bar:20s}] it {trainer.iter} {trainer.env_steps / 1e6:.2f}M/{cfg.total_steps / 1e6:.0f}M "
           f"{rate:.0f} st/s ETA {left / 3600:.1f} h | {succ} {ev} "
           + (f"demo={stats['demo_success']:.2f} " if "demo_success" in stats else "")
+          + (f"bc={stats['demo_bc_nll']:.1f} " if "demo_bc_nll" in stats else "")
           + f"pmr {stats.get('pmr_size', 0)} "
           f"ent {stats.get('entropy', 0):.2f}", file=sys.stderr, flush=True)
