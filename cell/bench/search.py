@@ -326,8 +326,9 @@ def plot(out, path: Path):
     rows = out["rows"]
     names = [r["designer"] for r in rows]
     rate = np.array([r["success_rate"] for r in rows])
-    lo = rate - np.array([r["ci95"][0] for r in rows])
-    hi = np.array([r["ci95"][1] for r in rows]) - rate
+    # clipped: at a rate of 1 the interval's upper end can sit a rounding error below it
+    lo = np.clip(rate - np.array([r["ci95"][0] for r in rows]), 0, None)
+    hi = np.clip(np.array([r["ci95"][1] for r in rows]) - rate, 0, None)
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw=dict(width_ratios=[3, 2]))
     x = np.arange(len(rows))
     colours = ["#999" if "ceiling" in n else "#c07030" if "scripted" in n else "#7a7" if "random" in n

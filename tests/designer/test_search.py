@@ -264,3 +264,13 @@ def test_scripted_anchor_builds_what_the_scripted_designer_builds_and_only_what_
         a, info = srch.step(mid, 2)
         assert info["replanned"] and isinstance(a, Placement) and a.index == r.actions[2].index
         assert (S.digest(mid), S._key(a)) in spy
+
+
+def test_bench_chart_takes_a_row_that_builds_every_bridge(tmp_path):
+    """A 100/100 row: Wilson's upper end is 1 up to rounding; the chart must still draw."""
+    from cell.bench.search import plot
+    from cell.designer.evaluate import wilson
+    rows = [dict(designer=name, success_rate=k / 100, ci95=list(wilson(k, 100)), design_s_median=0.1,
+                 design_s_p95=0.4) for name, k in (("search K=16 + scripted plan", 100), ("open loop", 66))]
+    plot(dict(rows=rows, episodes=100, solvable_fraction=1.0, policy_env_steps=1), tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 1000
