@@ -108,7 +108,8 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
             services.append(PlannerService(bus, low_level=low_level, seed=seed))
         if "designer" in serve_local:
             services.append(DesignerService(bus, policy, scripted=(designer == "scripted"), search_k=search,
-                                            search_budget=budget, seed=seed, scripted_anchor=(designer == "search")))
+                                            search_budget=budget, seed=seed,
+                                            scripted_anchor=(designer == "search") and ("first" if low_level == "motion" else True)))
         if video and "twin" in serve_local:
             twin.start_video(video)
         ctl = Controller(bus, display=display, max_steps=max_steps)

@@ -42,7 +42,7 @@ class DesignerService:
     """Serves rpc/design with a learned policy (`policy` folder) or the scripted baseline."""
 
     def __init__(self, bus, policy: str | None = None, scripted: bool = False, search_k: int = 1,
-                 search_budget: float = 30.0, seed: int = 0, feasible=None, scripted_anchor: bool = False):
+                 search_budget: float = 30.0, seed: int = 0, feasible=None, scripted_anchor=False):
         from .designer.designer import Designer
         self.bus = bus
         self.scripted = scripted

@@ -20,8 +20,9 @@ feasible; if nothing is feasible the no-op is simulated and kept).
 Before searching, `design()` simulates the policy's own argmax rollout (the "anchor", the
 open-loop policy of the paper, at most `horizon` simulations). If it builds a bridge, that
 sequence is returned: search with k > 1 is therefore never worse than k = 1 in the twin,
-task by task, whatever the budget. With `scripted=True` (what `cell build` runs by default)
-a second anchor follows when the first fails: the scripted geometric designer's closed loop
+task by task, whatever the budget. With `scripted=True` (what `cell build --low-level teleport` runs by default)
+a second anchor follows when the first fails (`scripted="first"`, the default with the motion
+low level: it goes before the policy's rollout, whose placements no planner checked): the scripted geometric designer's closed loop
 (`scripted.ClosedLoop`, layout fixed at step 0, continued from the state searched), its
 placements continuous; a search with it is never worse than the scripted designer either. The anchor is always completed; the budget
 (`budget_s`, wall-clock seconds per bridge) bounds the search after it. When the budget
@@ -287,7 +288,12 @@ class Search:
         self.horizon = int(horizon)
         self.anchor = (proposer == "policy") if anchor is None else bool(anchor)
         self.max_draws = max_draws
-        self.scripted, self.joint_gap = bool(scripted), joint_gap
+        # scripted: True tries the scripted plan after the policy's rollout, "first" before it
+        # (the motion low level: the policy's placements are not checked by a planner here,
+        # the scripted designer's are made for the gripper)
+        if scripted not in (False, True, "first"):
+            raise ValueError(f"scripted must be False, True or 'first', got {scripted!r}")
+        self.scripted, self.scripted_first, self.joint_gap = bool(scripted), scripted == "first", joint_gap
         self._loop = None                # the scripted closed loop of this bridge (layout from step 0)
         self.max_blocks = model.cfg.max_blocks if model is not None else MAX_BLOCKS
         workers = (os.cpu_count() or 1) if workers is None else int(workers)
@@ -462,6 +468,14 @@ class Search:
                 break
         return nd
 
+    def _scripted_anchor(self, root: Node, t0: int, info: dict):
+        sc = self._scripted_rollout(root, t0)
+        info["scripted_success"] = sc.success
+        if sc.success:
+            info["source"] = "scripted"
+            return sc
+        return None
+
     def _scripted_rollout(self, root: Node, t0: int) -> Node:
         """The scripted designer's closed loop from `root`, simulated step by step. Its layout
         is the one chosen at step 0 of this bridge; a copy of that loop continues from here."""
@@ -495,16 +509,15 @@ class Search:
                     budget_exhausted=False, exhausted_at=None, anchor_success=None, scripted_success=None,
                     source=None, depths=0, proposed=0, expanded=0)
         best = None
-        if self.anchor:
+        if self.scripted_first:
+            best = self._scripted_anchor(root, t0, info)
+        if best is None and self.anchor:
             anc = self._rollout(root, t0)
             info["anchor_success"] = anc.success
             if anc.success:
                 best, info["source"] = anc, "anchor"
-        if best is None and self.scripted:
-            sc = self._scripted_rollout(root, t0)
-            info["scripted_success"] = sc.success
-            if sc.success:
-                best, info["source"] = sc, "scripted"
+        if best is None and self.scripted and not self.scripted_first:
+            best = self._scripted_anchor(root, t0, info)
         if best is None and not (self.anchor and self.k == 1 and self.beam == 1):
             nodes, k = [root], self.k
             for t in range(t0, self.horizon):

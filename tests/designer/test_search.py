@@ -274,3 +274,12 @@ def test_bench_chart_takes_a_row_that_builds_every_bridge(tmp_path):
                  design_s_p95=0.4) for name, k in (("search K=16 + scripted plan", 100), ("open loop", 66))]
     plot(dict(rows=rows, episodes=100, solvable_fraction=1.0, policy_env_steps=1), tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 1000
+
+
+def test_scripted_first_goes_before_the_policys_rollout(model):
+    s0 = headline_state(11)
+    with S.Search(model, k=4, budget_s=None, workers=0, seed=0, horizon=H, scripted="first") as srch:
+        r = srch.design(s0)
+        assert r.success and r.info["source"] == "scripted" and r.info["anchor_success"] is None
+    with pytest.raises(ValueError):
+        S.Search(model, scripted="last")
