@@ -11,8 +11,8 @@ settle schedule (the `cell build` twin) as a transfer check.
 
 Rows: the open-loop policy (argmax, K=1, baseline a = search K=1), the search for each K,
 the search with the largest K anchored on the scripted plan as well (what `cell build` runs
-by default; its scripted placements are continuous), the scripted designer (b) and its plan snapped to the action bins, random instructions with
-the search's budget (c), and the expensive offline search (d) on a subset, the ceiling: a
+by default; its scripted placements are continuous), the scripted designer (b) and its plan
+snapped to the action bins, random instructions with the search's budget (c), and the expensive offline search (d) on a subset, the ceiling: a
 task is solvable when (d) or any row solves it.
 """
 from __future__ import annotations

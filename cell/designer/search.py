@@ -20,11 +20,12 @@ feasible; if nothing is feasible the no-op is simulated and kept).
 Before searching, `design()` simulates the policy's own argmax rollout (the "anchor", the
 open-loop policy of the paper, at most `horizon` simulations). If it builds a bridge, that
 sequence is returned: search with k > 1 is therefore never worse than k = 1 in the twin,
-task by task, whatever the budget. With `scripted=True` (what `cell build --low-level teleport` runs by default)
-a second anchor follows when the first fails (`scripted="first"`, the default with the motion
-low level: it goes before the policy's rollout, whose placements no planner checked): the scripted geometric designer's closed loop
-(`scripted.ClosedLoop`, layout fixed at step 0, continued from the state searched), its
-placements continuous; a search with it is never worse than the scripted designer either. The anchor is always completed; the budget
+task by task, whatever the budget. `scripted=True` adds a second anchor, tried when the
+first fails: the scripted designer's closed loop (`scripted.ClosedLoop`, layout fixed at step 0,
+continued from the state searched; continuous placements), so the search is never worse than
+the scripted designer either. `scripted="first"` (`cell build` with the motion low level) tries
+it before the policy's rollout, whose placements no planner has checked. The anchor is always
+completed; the budget
 (`budget_s`, wall-clock seconds per bridge) bounds the search after it. When the budget
 runs out mid-search, the remaining depths are expanded with the first candidate only
 (one simulation per step) and `info['budget_exhausted']` says so.

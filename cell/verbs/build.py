@@ -59,15 +59,17 @@ def choose_designer(choice: str, policy: str, explicit: bool, search: int) -> st
     open-loop policy ("policy"). A policy named with --policy must load (exit 2 otherwise); a
     broken default one is passed over for the scripted designer, with a note."""
     from ..designer.policy_file import load_policy
-    if explicit or choice == "policy":
-        load_policy(policy)               # a policy asked for by name must load: exit 2 if not
-    if choice == "scripted":
+    if choice == "scripted" and not explicit:
         return choice
     try:
         load_policy(policy)
     except UsageError as e:
+        if explicit or choice == "policy":   # a policy asked for by name must load: exit 2 if not
+            raise
         print(f"designer: scripted ({e})")
         return "scripted"
+    if choice == "scripted":
+        return choice
     if choice == "policy" or search == 1:
         return "policy"
     return "search"
