@@ -9,6 +9,11 @@ from dataclasses import dataclass
 from .controller import Controller, Report
 from .scene import Scene
 
+# what `cell build` designs with unless told otherwise: the search with K proposals per step and
+# this budget per bridge (docs/search.md measures it as the "build default" row)
+DEFAULT_SEARCH_K = 16
+DEFAULT_BUDGET_S = 30.0
+
 
 @dataclass
 class BuildResult:
@@ -79,7 +84,8 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
               designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
               display=live_display, bus=None, record: bool = True, max_steps: int = 30,
               scan: str = "perception", search: int = 1, budget: float = 30.0,
-              video: str | None = None) -> BuildResult:
+              video: str | None = None, plan_check: bool | None = None,
+              scripted_anchor: bool | str | None = None) -> BuildResult:
     from .bus import Bus
     from .components import DesignerService, PlannerService, TwinService
     from .designer.policy_file import load_policy
@@ -107,9 +113,20 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
         if "planner" in serve_local:
             services.append(PlannerService(bus, low_level=low_level, seed=seed))
         if "designer" in serve_local:
+            # with the motion generator the search asks the planner for every placement it keeps
+            # (a placement that stands in simulation may not plan), and tries the scripted plan first
+            motion_search = low_level == "motion" and designer != "scripted" and search > 1
+            if plan_check is None:
+                plan_check = motion_search
+            if scripted_anchor is None:
+                scripted_anchor = (designer == "search") and ("first" if low_level == "motion" else True)
+            feasible = None
+            if plan_check and motion_search:
+                from .planner.service import PlanCheck
+                feasible = PlanCheck(seed=seed)
             services.append(DesignerService(bus, policy, scripted=(designer == "scripted"), search_k=search,
-                                            search_budget=budget, seed=seed,
-                                            scripted_anchor=(designer == "search") and ("first" if low_level == "motion" else True)))
+                                            search_budget=budget, seed=seed, feasible=feasible,
+                                            scripted_anchor=scripted_anchor))
         if video and "twin" in serve_local:
             twin.start_video(video)
         ctl = Controller(bus, display=display, max_steps=max_steps)

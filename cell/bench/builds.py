@@ -18,6 +18,10 @@ def add_args(p):
     p.add_argument("--search", type=int, default=None, help="K (default 16 with --designer search, else 1)")
     p.add_argument("--low-level", choices=["motion", "teleport"], default="motion")
     p.add_argument("--ground-truth", action="store_true")
+    p.add_argument("--no-plan-check", action="store_true",
+                   help="search without asking the planner for each placement (motion low level)")
+    p.add_argument("--policy-first", action="store_true",
+                   help="search: the policy's rollout before the scripted plan (motion low level)")
     p.add_argument("--json", action="store_true")
 
 
@@ -38,7 +42,9 @@ def run(args) -> int:
         t0 = time.perf_counter()
         r = run_build(scene, policy=args.policy or str(DEFAULT_TELEPORT_POLICY), low_level=args.low_level,
                       designer=args.designer, display=None, record=False, seed=k, search=args.search,
-                      scan="ground_truth" if args.ground_truth else "perception")
+                      scan="ground_truth" if args.ground_truth else "perception",
+                      plan_check=False if args.no_plan_check else None,
+                      scripted_anchor=True if (args.policy_first and args.designer == "search") else None)
         missed = None
         if not r.verified and r.report.final_verdict is not None:   # why not: rays that found no deck
             from ..sim_twin.world import RAY_HIT_MIN_Z
@@ -52,6 +58,7 @@ def run(args) -> int:
     ok = sum(r["verified"] for r in rows)
     secs = [r["seconds"] for r in rows]
     out = dict(designer=args.designer, low_level=args.low_level, search=args.search, episodes=len(rows),
+               plan_check=not args.no_plan_check, policy_first=args.policy_first,
                success_rate=ok / len(rows), ci95=list(wilson(ok, len(rows))),
                build_s_median=float(np.median(secs)), build_s_p95=float(np.percentile(secs, 95)),
                failed_plans_per_build=float(np.mean([r["failed_plans"] for r in rows])), builds=rows)

@@ -1,7 +1,12 @@
 """`cell bench search`: design search against its baselines on the headline distribution.
 
 Tasks: 7 blocks, gap [0.55, 0.75] m, drawn with evaluation seeds (EVAL_SEED_BASE, disjoint
-from training; task i is what `cell eval` env i meets first). Low level: teleport. Every
+from training; task i is what `cell eval` env i meets first). Low level: teleport, or with
+`--low-level motion` the motion low level of `cell train/eval`: every placement a designer
+keeps must first plan as an xArm7 pick-and-place (planner.service.PlanCheck: grasps, OMPL,
+Ruckig, every sample checked) from the state it is applied to, a failed plan being a no-op;
+the plan is then collapsed to its end (teleport + settle), as the reference trains and
+evaluates. Whole builds with the arm's motion played under dynamics are `cell bench builds`. Every
 designer designs a whole sequence in FAST copies of the twin (exact replay); the sequence is
 then carried out in an independent FAST twin (restored before each step, as a fresh scan
 would be) and that twin's verdict is the result. A bridge counts when it stands after some
@@ -31,6 +36,13 @@ from ..tasks import HEADLINE
 MD_START, MD_END = "<!-- bench:search:start -->", "<!-- bench:search:end -->"
 
 
+def md_markers(low_level: str):
+    """The table's place in the markdown file, one per low level."""
+    if low_level == "teleport":
+        return MD_START, MD_END
+    return f"<!-- bench:search:{low_level}:start -->", f"<!-- bench:search:{low_level}:end -->"
+
+
 def add_args(p):
     p.add_argument("--episodes", type=int, default=100, help="tasks (>= 100 for the headline figure)")
     p.add_argument("--ks", default="1,4,16,64", help="candidates per step, argmax included (1 = open loop)")
@@ -45,9 +57,12 @@ def add_args(p):
     p.add_argument("--policy", default=str(DEFAULT_TELEPORT_POLICY), help="policy folder")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (tasks) and search seed")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="tasks designed in parallel")
+    p.add_argument("--low-level", choices=["teleport", "motion"], default="teleport",
+                   help="motion: every kept placement must plan as a pick-and-place (a failed plan is a no-op)")
     p.add_argument("--no-reference", action="store_true", help="skip the REFERENCE replay of standing bridges")
     p.add_argument("--md", default=str(DOCS / "search.md"), help="markdown file to put the table in ('' = none)")
-    p.add_argument("--png", default=str(DOCS / "search.png"), help="bar chart ('' = none)")
+    p.add_argument("--png", default=None, help="bar chart (default docs/search.png, docs/search-motion.png "
+                                                "with --low-level motion; '' = none)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -66,9 +81,11 @@ def variants(args) -> list:
     out = [("open loop (a), K=1", dict(kind="open"))]
     out += [(f"search K={k}" + (f" B={args.beam}" if args.beam > 1 else ""),
              dict(kind="search", k=k, beam=args.beam, budget=args.budget)) for k in ks if k > 1]
-    # what `cell build` runs by default: the search anchored on the policy and the scripted plan
-    out += [(f"search K={max(ks)} + scripted plan (build default)",
-             dict(kind="search", k=max(ks), beam=args.beam, budget=args.budget, scripted=True))]
+    # what `cell build` runs by default, its own K and budget: the search anchored on the policy
+    # and the scripted plan (with the motion low level the scripted plan first)
+    from ..build import DEFAULT_BUDGET_S, DEFAULT_SEARCH_K
+    out += [(f"search K={DEFAULT_SEARCH_K} + scripted plan (build default)",
+             dict(kind="search", k=DEFAULT_SEARCH_K, beam=1, budget=DEFAULT_BUDGET_S, scripted=True))]
     out += [("scripted (b)", dict(kind="scripted")), ("scripted, snapped to bins", dict(kind="scripted_q"))]
     out += [(f"random K={k} (c)", dict(kind="random", k=k, beam=args.beam, budget=args.budget)) for k in rks]
     return out
@@ -88,11 +105,15 @@ def _ints(text, flag):
 _W = {}
 
 
-def _init(policy, seed, horizon, reference):
+def _init(policy, seed, horizon, reference, low_level="teleport"):
     import torch
     torch.set_num_threads(1)          # 9-token forwards: threads only add contention
     from ..designer.policy_file import load_policy
-    _W.update(model=load_policy(policy)[0], seed=seed, horizon=horizon, reference=reference, made={})
+    check = None
+    if low_level == "motion":         # one planning world per worker, shared by its designers
+        from ..planner.service import PlanCheck
+        check = PlanCheck(seed=seed)
+    _W.update(model=load_policy(policy)[0], seed=seed, horizon=horizon, reference=reference, made={}, check=check)
 
 
 def _designer(name, spec):
@@ -100,21 +121,24 @@ def _designer(name, spec):
     from ..designer.search import Search
     made = _W["made"]
     if name not in made:
-        m, seed, h = _W["model"], _W["seed"], _W["horizon"]
+        m, seed, h, f = _W["model"], _W["seed"], _W["horizon"], _W["check"]
         kind = spec["kind"]
         if kind == "open":
-            d = baselines.open_loop(m, seed=seed, horizon=h)
+            d = baselines.open_loop(m, seed=seed, horizon=h, feasible=f)
         elif kind == "search":
+            # the build default: with the motion low level the scripted plan goes first (cell build)
+            sc = spec.get("scripted", False) and ("first" if f is not None else True)
             d = Search(m, k=spec["k"], beam=spec["beam"], budget_s=spec["budget"], workers=0, seed=seed, horizon=h,
-                       scripted=spec.get("scripted", False))
+                       scripted=sc, feasible=f)
         elif kind == "random":
-            d = baselines.random_search(m, spec["k"], budget_s=spec["budget"], seed=seed, beam=spec["beam"], horizon=h)
+            d = baselines.random_search(m, spec["k"], budget_s=spec["budget"], seed=seed, beam=spec["beam"], horizon=h,
+                                        feasible=f)
         elif kind == "scripted":
-            d = baselines.Scripted()
+            d = baselines.Scripted(feasible=f)
         elif kind == "scripted_q":
-            d = baselines.Scripted(quantize=True)
+            d = baselines.Scripted(quantize=True, feasible=f)
         elif kind == "ceiling":
-            d = baselines.Ceiling(m, k=spec["k"], beam=spec["beam"], seed=seed, budget_s=spec["budget"])
+            d = baselines.Ceiling(m, k=spec["k"], beam=spec["beam"], seed=seed, budget_s=spec["budget"], feasible=f)
             d.search.horizon = h
         else:
             raise ValueError(kind)
@@ -129,7 +153,10 @@ def _job(job):
     from ..sim_twin.world import FAST, REFERENCE
     state0 = task_state(i, _W["seed"])
     d = _designer(name, spec)
+    check = _W["check"]
+    c0 = (check.checks, check.failed, check.seconds) if check else (0, 0, 0.0)
     r = d.design(state0)
+    plans = ((check.checks - c0[0], check.failed - c0[1], check.seconds - c0[2]) if check else (0, 0, 0.0))
     # carry the sequence out in an independent twin: restored before each step (a fresh scan)
     twin = DesignEnv(profile=FAST, seed=1)
     s, verified, predicted_ok = state0, False, True
@@ -151,7 +178,7 @@ def _job(job):
     return dict(variant=name, task=i, success=bool(verified), predicted_match=predicted_ok, steps=r.steps,
                 design_s=r.design_s, sims=r.sims, budget_exhausted=bool(r.info.get("budget_exhausted")),
                 source=r.info.get("source") or r.info.get("solved_by"), solved_by=r.info.get("solved_by"),
-                reference=ref)
+                reference=ref, plan_checks=plans[0], plan_failed=plans[1], plan_s=plans[2])
 
 
 # -- run --------------------------------------------------------------------------------------------
@@ -175,7 +202,7 @@ def run(args) -> int:
     jobs += [(name, spec, i) for name, spec in order for i in range(args.episodes)]
     t0 = time.monotonic()
     results = []
-    initargs = (args.policy, args.seed, args.horizon, not args.no_reference)
+    initargs = (args.policy, args.seed, args.horizon, not args.no_reference, args.low_level)
     if args.jobs <= 1:
         _init(*initargs)
         for j, job in enumerate(jobs):
@@ -215,17 +242,22 @@ def run(args) -> int:
             budget_exhausted=sum(r["budget_exhausted"] for r in rs),
             predicted_mismatch=sum(not r["predicted_match"] for r in rs),
             reference_stands=(sum(refs), len(refs)),
-            solved_by=_count([r["solved_by"] for r in rs]) if spec["kind"] == "ceiling" else None))
+            solved_by=_count([r["solved_by"] for r in rs]) if spec["kind"] == "ceiling" else None,
+            plan_checks_mean=float(np.mean([r["plan_checks"] for r in rs])) if rs else 0.0,
+            plan_failed_mean=float(np.mean([r["plan_failed"] for r in rs])) if rs else 0.0,
+            plan_s_median=float(np.median([r["plan_s"] for r in rs])) if rs else 0.0))
     out = dict(policy=str(args.policy), policy_env_steps=(card.get("training") or {}).get("env_steps"),
                policy_saved=card.get("saved"), episodes=args.episodes, ceiling_subset=n_ceil,
                solvable=len(solved), solvable_fraction=(len(solved) / n_ceil) if n_ceil else None,
-               seed=args.seed, horizon=args.horizon, budget_s=args.budget, jobs=args.jobs,
+               seed=args.seed, horizon=args.horizon, budget_s=args.budget, jobs=args.jobs, low_level=args.low_level,
                cpus=os.cpu_count(), wall_s=wall, command=_command(args), rows=table,
                tasks={r["designer"]: [x["success"] for x in sorted(by[r["designer"]], key=lambda x: x["task"])]
                       for r in table if r["designer"] in by})
     md = markdown(out)
+    if args.png is None:
+        args.png = str(DOCS / ("search.png" if args.low_level == "teleport" else f"search-{args.low_level}.png"))
     if args.md:
-        write_md(Path(args.md), md)
+        write_md(Path(args.md), md, *md_markers(args.low_level))
     if args.png:
         plot(out, Path(args.png))
     if args.json:
@@ -268,6 +300,8 @@ def _command(args) -> str:
     if Path(args.policy).resolve() != DEFAULT_TELEPORT_POLICY.resolve():
         parts.append(f"--policy {args.policy}")
     parts += [f"--seed {args.seed}", f"--jobs {args.jobs}"]
+    if args.low_level != "teleport":
+        parts.append(f"--low-level {args.low_level}")
     if args.no_reference:
         parts.append("--no-reference")
     return " ".join(parts)
@@ -278,7 +312,7 @@ def markdown(out) -> str:
     lines = [f"Command: `{out['command']}`  ",
              f"Policy `{out['policy']}` ({out['policy_env_steps']} env steps, saved {out['policy_saved']}); "
              f"{out['episodes']} headline tasks (7 blocks, gap 0.55-0.75 m, evaluation seeds, seed {out['seed']}); "
-             f"teleport low level; horizon {out['horizon']}; {out['jobs']} tasks in parallel on "
+             f"{out.get('low_level', 'teleport')} low level; horizon {out['horizon']}; {out['jobs']} tasks in parallel on "
              f"{out['cpus']} CPUs; wall {out['wall_s'] / 60:.1f} min.  "]
     if out["ceiling_subset"]:
         lines.append(f"Ceiling subset: the first {out['ceiling_subset']} tasks; solvable (by the ceiling search or "
@@ -297,6 +331,10 @@ def markdown(out) -> str:
         lines.append(f"| {r['designer']} | {k} | {budget} | {r['successes']}/{r['episodes']} "
                      f"({r['success_rate']:.2f}) | {lo:.2f}-{hi:.2f} | {sub} | {r['design_s_median']:.2f} | "
                      f"{r['design_s_p95']:.2f} | {r['sims_mean']:.0f} | {r['budget_exhausted']} | {ref} |")
+    if out.get("low_level", "teleport") != "teleport":
+        lines += ["", "Plan checks per bridge (the planner asked, of them failed; median planning s per bridge): "
+                  + "; ".join(f"{r['designer']}: {r['plan_checks_mean']:.1f}, {r['plan_failed_mean']:.1f}, "
+                              f"{r['plan_s_median']:.1f} s" for r in out["rows"]) + "."]
     bad = sum(r["predicted_mismatch"] for r in out["rows"])
     lines += ["", f"Simulated outcome vs the independent twin: {bad} mismatches over "
               f"{sum(r['episodes'] for r in out['rows'])} designs."]
@@ -306,12 +344,12 @@ def markdown(out) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_md(path: Path, block: str):
+def write_md(path: Path, block: str, start: str = MD_START, end: str = MD_END):
     text = path.read_text() if path.exists() else "# Design search\n\n"
-    body = f"{MD_START}\n{block}{MD_END}"
-    if MD_START in text and MD_END in text:
-        a, rest = text.split(MD_START, 1)
-        _, b = rest.split(MD_END, 1)
+    body = f"{start}\n{block}{end}"
+    if start in text and end in text:
+        a, rest = text.split(start, 1)
+        _, b = rest.split(end, 1)
         text = a + body + b
     else:
         text = text.rstrip() + "\n\n## Measured\n\n" + body + "\n"
@@ -340,7 +378,7 @@ def plot(out, path: Path):
     a.set_xticks(x, names, rotation=35, ha="right", fontsize=8)
     a.set_ylim(0, 1.05)
     a.set_ylabel("bridges standing (95 % CI)")
-    a.set_title(f"headline tasks, teleport ({out['episodes']} tasks)", fontsize=10)
+    a.set_title(f"headline tasks, {out.get('low_level', 'teleport')} ({out['episodes']} tasks)", fontsize=10)
     med = np.array([max(r["design_s_median"], 1e-4) for r in rows])
     p95 = np.array([max(r["design_s_p95"], 1e-4) for r in rows])
     b.bar(x - 0.2, med, 0.4, label="median", color="#3a6ea5")

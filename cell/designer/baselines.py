@@ -1,4 +1,4 @@
-"""Baselines for the design search (cell bench search), all on the teleport low level.
+"""Baselines for the design search (cell bench search), teleport or motion low level.
 
 Every designer here has `.design(state) -> DesignResult` (cell.designer.search): a whole
 instruction sequence carried out step by step in a FAST copy of the twin from `state`
@@ -16,6 +16,11 @@ instruction sequence carried out step by step in a FAST copy of the twin from `s
                         the open-loop rollout as candidate sequences. A task any of them
                         solves is solvable; the fraction is a lower bound on the solvable
                         fraction, an estimate of the ceiling.
+
+On the motion low level every designer takes the same `feasible(scene, placement)` hook
+(planner.service.PlanCheck): a placement that does not plan as a pick-and-place is a no-op,
+as in `cell train/eval --low-level motion`; the scripted designer then leaves the gripper
+its joint gap between decks.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ import time
 from ..sim_twin.world import scene_from_state
 from . import scripted
 from .env import HORIZON, encode
-from .search import NOOP, DesignResult, LocalSim, Search, as_state
+from .search import NOOP, DesignResult, LocalSim, Search, as_placement, as_state
 
 def open_loop(model, seed: int = 0, workers: int = 0, **kw) -> Search:
     """(a) argmax, k = 1."""
@@ -39,12 +44,16 @@ def random_search(model, k: int, budget_s: float | None = 30.0, seed: int = 0, w
 class _Sequence:
     """Carries out a fixed instruction list from a state, one simulation per step."""
 
-    def __init__(self, sim=None):
+    def __init__(self, sim=None, feasible=None):
         self.sim = sim or LocalSim()
+        self.feasible = feasible
 
     def run(self, state, instrs, horizon: int = HORIZON):
         actions, states, success, sims = [], [], False, 0
         for ins in instrs[:horizon]:
+            pl = as_placement(ins)
+            if self.feasible is not None and pl is not None and not self.feasible(scene_from_state(state)[0], pl):
+                ins = NOOP                        # a failed plan: nothing moves
             (o,), _ = self.sim.run([(state, ins)])
             sims += 1
             actions.append(ins)
@@ -62,13 +71,15 @@ class Scripted:
     """(b) the scripted geometric designer. `quantize=True` snaps every placement to the
     policy's action bins (what the learned designer could express)."""
 
-    def __init__(self, quantize: bool = False):
+    def __init__(self, quantize: bool = False, feasible=None):
         self.quantize = quantize
-        self._seq = _Sequence()
+        self.feasible = feasible
+        self._seq = _Sequence(feasible=feasible)
 
     def plan(self, state) -> list:
         scene, _ = scene_from_state(as_state(state))
-        pls = scripted.plan(scene, joint_gap=0.0)     # teleport: decks end to end, no gripper
+        # teleport: decks end to end; motion: the gripper's joint gap between them
+        pls = scripted.plan(scene, joint_gap=None if self.feasible is not None else 0.0)
         if self.quantize:
             return [encode(p.index, p.y, p.z, p.theta) for p in pls]
         return pls
@@ -81,8 +92,10 @@ class Scripted:
         actions, states, success, final, sims = self._seq.run(state, instrs)
         info = dict(source="scripted" + ("-quantized" if self.quantize else ""), planned=len(instrs),
                     no_layout=not instrs, budget_exhausted=False)
-        # design time: the plan only; the simulations here are the twin carrying it out
-        return DesignResult(actions, states, success, final, plan_s, sims, info)
+        # design time: the plan, and with the motion low level its plan checks (asked while the
+        # twin carries the placements out, one simulation each: ~5 ms, counted too)
+        design_s = plan_s if self.feasible is None else time.monotonic() - t0
+        return DesignResult(actions, states, success, final, design_s, sims, info)
 
     def close(self):
         self._seq.close()
@@ -97,10 +110,11 @@ class Ceiling:
     """(d) expensive offline search: is the task solvable at all (by anything we have)?"""
 
     def __init__(self, model, k: int = 128, beam: int = 4, seed: int = 0, workers: int = 0,
-                 budget_s: float | None = None):
-        self.search = Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed)
-        self.scripted = Scripted()
-        self.scripted_q = Scripted(quantize=True)
+                 budget_s: float | None = None, feasible=None):
+        self.search = Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed, feasible=feasible,
+                             scripted=feasible is not None)
+        self.scripted = Scripted(feasible=feasible)
+        self.scripted_q = Scripted(quantize=True, feasible=feasible)
 
     def design(self, state, **_) -> DesignResult:
         state = as_state(state)

@@ -13,8 +13,11 @@ The same builds give (observation, action) pairs for a behaviour-cloning term
 (`TrainConfig.demo_bc_coef`, every step of every kept build, the first included): the policy is
 shown the piers-first construction it would otherwise have to discover.
 
-Only builds that stand at the end are kept. The pool is a pure function of (seed, tasks, Ns),
-so a resumed run rebuilds the same one instead of storing it.
+Only builds that stand at the end are kept. The pool is a pure function of (seed, tasks, Ns,
+low level), so a resumed run rebuilds the same one instead of storing it. For the "clearance"
+(and motion) low levels the scripted designer leaves the gripper its joint gap and a snapped
+placement that overlaps a neighbour is a no-op, as it would be for the policy, so the builds
+shown are ones the arm could set down.
 """
 from __future__ import annotations
 
@@ -36,13 +39,15 @@ class DemoPool:
     summary: dict
 
 
-def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS) -> DemoPool:
+def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "teleport") -> DemoPool:
     """Tasks are drawn from the hard gap range of each N in turn and built by the quantized
     scripted designer; standing builds are kept."""
     from .baselines import Scripted
+    from .env import ClearanceCheck
     rng = np.random.default_rng([seed, 11])
     states, obs, actions, built, steps = [], [], [], 0, []
-    with Scripted(quantize=True) as designer:
+    check = ClearanceCheck() if low_level != "teleport" else None
+    with Scripted(quantize=True, feasible=check) as designer:
         for i in range(int(n_tasks)):
             n = ns[i % len(ns)]
             scene = sample_task(rng, TaskConfig(n_choices=(n,), hard_ratio={n: 1.0}), n=n)
@@ -54,7 +59,9 @@ def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS) -> DemoPool:
             states += [np.asarray(s, np.float64).copy() for s in r.states[1:]]
             obs += [obs_of_state(np.asarray(s, np.float64)) for s in r.states]
             actions += [tuple(int(x) for x in a) for a in r.actions]
+    if check is not None:
+        check.close()
     summary = dict(tasks=int(n_tasks), built=built, states=len(states), pairs=len(actions),
-                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns))
+                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns), low_level=low_level)
     return DemoPool(states, np.asarray(obs, np.float32).reshape(len(obs), *(obs[0].shape if obs else (0, 0))),
                     np.asarray(actions, np.int64).reshape(-1, 4), summary)

@@ -16,6 +16,7 @@ import numpy as np
 from ..scene import CLIFF_X, MAX_BLOCKS, SLOTS, SLOT_Z, Scene
 from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World, p as _pb
 from ..tasks import TaskConfig, sample_task
+from ..planner.motion import HELD_TOL
 from .observation import in_reach, observe_arrays
 
 WORLD_FRAME = _pb.WORLD_FRAME
@@ -77,6 +78,10 @@ class DesignEnv:
         # "motion": every instruction must plan as an xArm7 pick-and-place first (a failed plan is
         # a no-op); the planned path is then collapsed to its end, as the reference trains.
         # "mixed": motion with probability `motion_prob` (the current success rate), else teleport.
+        # "clearance" (a departure from the paper, ~1000x cheaper than planning): teleport, but
+        # a block whose target overlaps another block or a cliff by more than the planner's
+        # HELD_TOL is not moved -- the motion generator's commonest refusal of the teleport
+        # policy's placements (transfer: GOAL_IN_COLLISION, decks pushed into their neighbours).
         self.low_level = low_level
         self.motion_prob = {}                  # N -> probability of the motion low level ("mixed")
         self.release_sigma = release_sigma
@@ -118,6 +123,9 @@ class DesignEnv:
                 pl = None
             elif plan.placed is not None:        # the same box as the target, maybe a symmetric pose
                 pl = _Placed(pl.index, tuple(plan.placed[0]), tuple(plan.placed[1]))
+        if pl is not None and self.low_level == "clearance" and \
+                self.world.overlap(pl.index, pl.pos, pl.quat) > HELD_TOL:
+            plan_failed, pl = "transfer:GOAL_IN_COLLISION (clearance)", None
         if pl is not None:
             w = self.world
             if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
@@ -158,6 +166,22 @@ class DesignEnv:
 
     def scene(self) -> Scene:
         return self.world.read_scene()
+
+
+class ClearanceCheck:
+    """feasible(scene, placement) -> bool of the "clearance" low level, for designers that run
+    outside a DesignEnv (the demonstrations): the block at its target overlaps no other block
+    or cliff by more than HELD_TOL. Holds a FAST world of its own."""
+
+    def __init__(self):
+        self.world = World(profile=FAST)
+
+    def __call__(self, scene: Scene, pl) -> bool:
+        self.world.load_scene(scene, redraw_restitution=False)
+        return self.world.overlap(pl.index, pl.pos, pl.quat) <= HELD_TOL
+
+    def close(self):
+        self.world.close()
 
 
 @dataclass(frozen=True)

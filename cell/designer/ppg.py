@@ -64,7 +64,7 @@ class TrainConfig:
     curriculum: bool = True
     hard_only: bool = False              # every task from the hard gap range of its N (ablations)
     profile: str = "fast"
-    low_level: str = "teleport"          # teleport | motion | mixed (motion with p = success rate)
+    low_level: str = "teleport"          # teleport | motion | mixed (motion with p = success rate) | clearance
     release_sigma: float = 0.0           # N; the reference fine-tunes with 10
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
@@ -118,7 +118,7 @@ class Trainer:
         self.demo = None
         if cfg.demo_rate > 0 or cfg.demo_bc_coef > 0:
             from .demos import demo_pool
-            self.demo = demo_pool(cfg.demo_tasks, cfg.seed)
+            self.demo = demo_pool(cfg.demo_tasks, cfg.seed, low_level=cfg.low_level)
             self.demo_summary = self.demo.summary
             self.demos = self.demo.states if cfg.demo_rate > 0 else []
             self.demo_obs = torch.as_tensor(self.demo.obs, device=self.device)

@@ -302,6 +302,7 @@ class Search:
         self.history: list = []          # (state digest, instruction) of every simulation of the last design
         self._simulated: set = set()
         self._cache: dict = {}           # (digest, instr) -> Outcome, within one design
+        self._feasible: dict = {}        # (digest, instr) -> the hook's answer, within one design
         self._plan = None                # (DesignResult, t0) followed by step() while the twin agrees
         self._bridge_deadline = None
         self._bridge_started = False
@@ -453,8 +454,11 @@ class Search:
         pl = instr if isinstance(instr, Placement) else decode(instr)
         if pl is None:
             return True
-        scene, _ = scene_from_state(parent.state)
-        return bool(self.feasible(scene, pl))
+        key = (digest(parent.state), _key(instr))      # a plan check costs 0.1-1 s: ask once per design
+        if key not in self._feasible:
+            scene, _ = scene_from_state(parent.state)
+            self._feasible[key] = bool(self.feasible(scene, pl))
+        return self._feasible[key]
 
     # -- the anchor: the policy's own argmax rollout ----------------------------------------------
     def _rollout(self, root: Node, t0: int) -> Node:
@@ -503,6 +507,7 @@ class Search:
         if deadline is None and self.budget_s is not None:
             deadline = start + self.budget_s
         self._cache, self.history, self._simulated = {}, [], set()    # per design: memory stays bounded
+        self._feasible = {}
         sims0 = self.sims
         state = as_state(x)
         root = Node(state, obs_of_state(state, self.max_blocks))

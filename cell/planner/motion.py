@@ -21,8 +21,13 @@ import numpy as np
 
 from ..scene import Scene
 from .failures import Failure, PlanFailure
+from .kinematics import TCP_OFFSET
 from .frames import pos_quat
 from .robot import DOF, Robot
+
+# where a held block rests (pick and place) it may sink this far into its support or a
+# neighbour: designer targets are binned (DesignEnv's "clearance" low level reads it too)
+HELD_TOL = 0.004
 
 _ompl_quiet = False
 
@@ -75,7 +80,7 @@ HAND_LINKS = ("left_finger", "right_finger")     # may touch the held block
 class CollisionChecker:
     """`valid(q)`: the arm at q (and the held block, if any) is collision-free."""
 
-    def __init__(self, robot: Robot, robot_margin: float = 0.0, held_tol: float = 0.004,
+    def __init__(self, robot: Robot, robot_margin: float = 0.0, held_tol: float = HELD_TOL,
                  held_clearance: float = 0.002, rest_radius: float = 0.015):
         self.robot = robot
         self.w = robot.world
@@ -157,12 +162,14 @@ class CollisionChecker:
         """None when collision-free, else a short description of the first contact found
         (leaving the workspace fence counts: a path the safety gate would refuse is no path)."""
         self.checks += 1
-        if self.fence is not None:
-            tcp = self.robot.tcp_pose(q)[:3, 3]
-            if np.any(tcp < self.fence[0]) or np.any(tcp > self.fence[1]):
-                return "fence: the TCP at " + str(np.round(tcp, 3).tolist())
         p, body = self.p, self.body
         p.resetJointStatesMultiDof(body, self.robot.arm_joints, [[float(v)] for v in q])  # 1 call, ~9 us
+        if self.fence is not None:
+            # PyBullet's forward kinematics (~3 us) rather than robot.tcp_pose (~40 us, numpy);
+            # the two agree to 1e-6 m (test_fence_check_uses_the_same_tcp_as_the_robot_model)
+            tcp = self.tcp_position()
+            if np.any(tcp < self.fence[0]) or np.any(tcp > self.fence[1]):
+                return "fence: the TCP at " + str(np.round(tcp, 3).tolist())
         held = None
         if self.held is not None:
             held = self.w.blocks[self.held]
@@ -180,6 +187,13 @@ class CollisionChecker:
                 if c[2] != body and c[8] < limit:
                     return f"held block vs body {c[2]}"
         return self._self_collision()
+
+    def tcp_position(self) -> np.ndarray:
+        """World TCP position of the arm as last set in the planning world."""
+        (fx, fy, fz), (x, y, z, w) = self.p.getLinkState(self.body, self.robot.flange,
+                                                         computeForwardKinematics=True)[4:6]
+        d = TCP_OFFSET                       # along the flange's z axis
+        return np.array([fx + d * 2 * (x * z + w * y), fy + d * 2 * (y * z - w * x), fz + d * (1 - 2 * (x * x + y * y))])
 
     def _self_collision(self) -> str | None:
         p, body = self.p, self.body

@@ -79,3 +79,23 @@ class MotionPlanner:
         t0 = time.perf_counter()
         result = self.planner.plan(scene, placement, q_start=scene.joints)
         return plan_to_msg(result, step, time.perf_counter() - t0)
+
+
+class PlanCheck:
+    """feasible(scene, placement) -> bool for the design search on the motion low level: does
+    the pick-and-place plan (grasp, OMPL paths, Ruckig timing, every sample checked)? The
+    check plans for real on a planning world of its own; `checks`, `failed` and `seconds`
+    count what it cost."""
+
+    def __init__(self, seed: int = 0):
+        self.planner = MotionPlanner(seed=seed).planner
+        self.checks = self.failed = 0
+        self.seconds = 0.0
+
+    def __call__(self, scene, placement) -> bool:
+        t0 = time.perf_counter()
+        ok = bool(self.planner.plan(scene, placement, q_start=scene.joints).ok)
+        self.seconds += time.perf_counter() - t0
+        self.checks += 1
+        self.failed += not ok
+        return ok

@@ -136,6 +136,7 @@ class World:
         """A fresh simulation (no solver history): the same state then gives the same outcome
         in any world. Cheap for training worlds (boxes only); full worlds reload meshes."""
         self.p.resetSimulation()
+        self._probes = {}
         self._build_static()
 
 
@@ -309,6 +310,20 @@ class World:
         return True
 
     # -- the success test (FACTS §1.5) ------------------------------------------------------------
+    def overlap(self, i: int, pos, quat) -> float:
+        """How deep [m] block i would sink into another block or a cliff if it stood at (pos,
+        quat); 0 when clear. Nothing moves: a probe shape of the block's size is queried."""
+        probes = self.__dict__.setdefault("_probes", {})
+        key = round(self.lengths[i], 9)
+        if key not in probes:
+            probes[key] = self.p.createCollisionShape(p.GEOM_BOX, halfExtents=(BLOCK_HALF_W, key / 2, BLOCK_HALF_W))
+        deepest = 0.0
+        for b in [x for k, x in enumerate(self.blocks) if k != i] + list(self.cliffs):
+            for c in self.p.getClosestPoints(bodyA=b, bodyB=-1, distance=0.0, collisionShapeB=probes[key],
+                                             collisionShapePositionB=pos, collisionShapeOrientationB=quat):
+                deepest = max(deepest, -c[8])
+        return deepest
+
     def faces(self) -> tuple:
         """Inner faces of the cliffs along y (low, high)."""
         lo = self.p.getBasePositionAndOrientation(self.cliffs[0])[0][1] + self.cliff_half[0][1]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 
+from ..build import DEFAULT_BUDGET_S, DEFAULT_SEARCH_K
 from ..errors import UsageError
 from ..paths import DEFAULT_POLICY, DEFAULT_TELEPORT_POLICY, OUT
 from .common import add_bus_args, add_task_args, bus_from_args, scene_from_args
@@ -26,10 +27,11 @@ def add_args(p):
                    help="auto (default): search the twin over the policy's proposals, anchored on the "
                         "policy's rollout and the scripted plan; policy: the search without the scripted "
                         "anchor; scripted: the scripted geometric designer alone")
-    p.add_argument("--search", type=int, default=16, metavar="K",
+    p.add_argument("--search", type=int, default=DEFAULT_SEARCH_K, metavar="K",
                    help="simulate K candidate instructions per step in the twin and keep the best "
-                        "(default 16; 1 = the paper's open-loop designer)")
-    p.add_argument("--budget", type=float, default=30.0, metavar="S", help="design search budget per bridge, s")
+                        f"(default {DEFAULT_SEARCH_K}; 1 = the paper's open-loop designer)")
+    p.add_argument("--budget", type=float, default=DEFAULT_BUDGET_S, metavar="S",
+                   help=f"design search budget per bridge, s (default {DEFAULT_BUDGET_S:g})")
     p.add_argument("--ground-truth", action="store_true",
                    help="(twin) skip perception: the first scan reads the twin's state")
     p.add_argument("--video", metavar="FILE.mp4", help="render the build from a twin camera into an MP4")

@@ -22,7 +22,7 @@ def add_args(p):
     p.add_argument("--gap-min", type=float, default=HEADLINE["gap_range"][0], help="metres")
     p.add_argument("--gap-max", type=float, default=HEADLINE["gap_range"][1], help="metres")
     p.add_argument("--tasks-from", metavar="DIR", help="evaluate on the initial scenes of these recordings")
-    p.add_argument("--low-level", choices=["teleport", "motion"], default="teleport")
+    p.add_argument("--low-level", choices=["teleport", "motion", "clearance"], default="teleport")
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
@@ -56,7 +56,7 @@ def run(args) -> int:
         ns = [0]
     results, finals = [], []
     # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8)
-    sigma = 10.0 if args.low_level == "motion" else 0.0
+    sigma = 10.0 if args.low_level in ("motion", "clearance") else 0.0
     with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
                 release_sigma=sigma) as venv:
         for k, n in enumerate(ns):
@@ -65,8 +65,12 @@ def run(args) -> int:
             share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
             if args.search > 1:   # counts a bridge at the first step it stands, as a build does
                 from ..designer.search import evaluate_search
+                feasible = None
+                if args.low_level == "motion":    # the search keeps only placements that plan
+                    from ..planner.service import PlanCheck
+                    feasible = PlanCheck(seed=args.seed)
                 r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
-                                    budget_s=args.budget, keep_final=bool(args.png))
+                                    budget_s=args.budget, keep_final=bool(args.png), feasible=feasible)
             else:
                 r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png))
             results += r["outcomes"]

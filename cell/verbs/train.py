@@ -48,9 +48,11 @@ def add_args(p):
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.add_argument("--address", help="Ray cluster address (with --backend ray)")
     p.add_argument("--init", help="start from this policy folder (fine-tuning)")
-    p.add_argument("--low-level", choices=["teleport", "motion", "mixed"], default="teleport",
+    p.add_argument("--low-level", choices=["teleport", "motion", "mixed", "clearance"], default="teleport",
                    help="motion: every instruction must plan as an xArm7 pick-and-place (fine-tuning); "
-                        "mixed: motion with probability = the current success rate")
+                        "mixed: motion with probability = the current success rate; clearance: teleport, "
+                        "but a block whose target overlaps another body is not moved (a cheap stand-in "
+                        "for the planner's commonest refusal; not in the paper)")
     p.add_argument("--release-force", type=float, default=None,
                    help="sigma of the random release force, N (default 10 with motion, else 0)")
     p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "

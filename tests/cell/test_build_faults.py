@@ -60,8 +60,9 @@ def test_killed_designer_ends_the_build_with_a_fault(tmp_path):
     assert fatal and "designer" in fatal[0].msg.text
     noticed = fatal[0].t
     assert noticed - killed_at[0] < 1.0, f"noticed {noticed - killed_at[0]:.3f} s after the kill"
-    # no arm command (trajectory) after the fault
-    assert not [m for m in rec.messages if m.key.endswith("/trajectory") and m.t > killed_at[0] + 0.05]
+    # no arm command (trajectory) once the fault is noticed; the instruction designed just before
+    # the kill may still be planned and carried out (on a loaded machine, well after the kill)
+    assert not [m for m in rec.messages if m.key.endswith("/trajectory") and m.t > noticed]
     assert rec.initial_scene is not None
 
 

@@ -62,3 +62,23 @@ def test_bad_demo_arguments_are_one_line_and_exit_2(tmp_path, capsys):
     assert main(["train", "--run", str(tmp_path / "c"), "--demo-bc", "-1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("cell: error: --demo-") for line in err)
+
+
+def test_clearance_demonstrations_are_ones_the_clearance_low_level_accepts():
+    """For the clearance low level every demonstrated action moves its block there (none
+    overlaps a neighbour), and the builds still stand: replayed in such an env they build."""
+    from cell.designer.env import decode
+    pool = demo_pool(8, seed=3, low_level="clearance")
+    assert pool.summary["low_level"] == "clearance" and pool.summary["built"] >= 2
+    env = DesignEnv(seed=0, low_level="clearance")
+    try:
+        moved = 0
+        for s in pool.states[:6]:
+            env.reset(state=s)
+            k = next(i for i, o in enumerate(pool.obs) if np.allclose(o, env.observe(), atol=1e-5))
+            info = env.step(tuple(int(x) for x in pool.actions[k]))[3]
+            assert decode(tuple(pool.actions[k])) is None or info["plan_failed"] is None
+            moved += info["moved"]
+        assert moved >= 1
+    finally:
+        env.world.close()

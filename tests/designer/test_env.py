@@ -332,3 +332,28 @@ def test_observe_scene_equals_env_observe(make_env, profile):
     o = env.observe()
     assert np.array_equal(observe(sc), o)
     assert o[0, 8] == pytest.approx(sc.blocks[0].lin_vel[2] * VEL_SCALE, rel=1e-5)
+
+
+def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
+    """`--low-level clearance`: a pier whose target overlaps a standing pier by more than the
+    planner's tolerance is not moved (as the motion generator refuses it); one that clears it
+    is; the teleport low level moves both."""
+    from cell.designer.env import DesignEnv, decode, encode
+    from cell.planner.motion import HELD_TOL
+    from cell.scene import make_scene
+    from cell.sim_twin.world import FAST
+    scene = make_scene([0.2, 0.2, 0.2], gap=0.4, valley_y=0.6)
+    first = encode(0, 0.514, 0.1, 1.5708)                  # a standing pier in the valley
+    for low, shift, moved in (("clearance", 2, False), ("clearance", 3, True), ("teleport", 2, True)):
+        env = DesignEnv(profile=FAST, low_level=low)
+        env.reset(scene=scene)
+        assert env.step(first)[3]["moved"]
+        a = (2, first[1] + shift, first[2], first[3])      # block 1 as a pier `shift` y bins on
+        pl, w = decode(a), env.world
+        gap = (pl.y - w.p.getBasePositionAndOrientation(w.blocks[0])[0][1]) - 0.05
+        deep = w.overlap(1, pl.pos, pl.quat)
+        assert (deep > HELD_TOL) == (gap < -HELD_TOL), (gap, deep)   # the probe measures the overlap
+        info = env.step(a)[3]
+        assert info["moved"] is moved, (low, shift, gap)
+        assert (info["plan_failed"] is None) is moved
+        env.world.close()

@@ -283,3 +283,55 @@ def test_scripted_first_goes_before_the_policys_rollout(model):
         assert r.success and r.info["source"] == "scripted" and r.info["anchor_success"] is None
     with pytest.raises(ValueError):
         S.Search(model, scripted="last")
+
+
+class Refuses:
+    """A feasibility hook (the motion low level's place) that refuses every placement of
+    the given blocks and records what it was asked."""
+
+    def __init__(self, blocks):
+        self.blocks, self.asked = set(blocks), []
+
+    def __call__(self, scene, pl):
+        ok = pl.index not in self.blocks
+        self.asked.append((pl.index, ok))
+        return ok
+
+
+def test_a_refused_placement_is_never_returned(model, spy):
+    """With a feasibility hook, every placement the search returns was accepted by the hook
+    on the state it is returned for; the scripted anchor stops at its first refused block."""
+    s0 = headline_state(11)
+    hook = Refuses({0, 1, 2, 3, 4, 5, 6})                 # nothing may move: no bridge
+    with S.Search(model, k=4, budget_s=None, workers=0, seed=0, horizon=H, scripted="first", feasible=hook) as srch:
+        r = srch.design(s0)
+    assert not r.success and hook.asked
+    assert all(S.as_placement(a) is None for a in r.actions)
+    hook = Refuses({r0 for r0 in range(7)} - {0, 1, 2, 3, 4})   # two blocks may not move
+    with S.Search(model, k=4, budget_s=None, workers=0, seed=0, horizon=H, scripted="first", feasible=hook) as srch:
+        r = srch.design(s0)
+        for st, a in zip(r.states, r.actions):
+            pl = S.as_placement(a)
+            assert pl is None or pl.index not in hook.blocks
+            assert srch.was_simulated(st, a)
+
+
+def test_scripted_baseline_turns_a_refused_placement_into_a_no_op(model):
+    s0 = headline_state(100)
+    with Scripted(feasible=Refuses(set(range(7)))) as sc:
+        r = sc.design(s0)
+    assert not r.success and r.actions and all(a == S.NOOP for a in r.actions)
+    with Scripted(feasible=Refuses(set())) as sc:
+        r = sc.design(s0)
+    assert r.success and all(isinstance(a, S.Placement) for a in r.actions)
+
+
+def test_bench_motion_smoke(tmp_path):
+    """`cell bench search --low-level motion`: the planner is asked, the table says so."""
+    from cell.cli import main
+    md = tmp_path / "s.md"
+    rc = main(["bench", "search", "--low-level", "motion", "--episodes", "1", "--ks", "1", "--ceiling-episodes", "0",
+               "--horizon", "2", "--jobs", "1", "--md", str(md), "--png", "", "--json"])
+    assert rc == 0
+    text = md.read_text()
+    assert "motion low level" in text and "bench:search:motion:start" in text and "Plan checks per bridge" in text

@@ -88,3 +88,25 @@ def test_named_failures_for_start_and_goal(planner, simple_scene):
     with pytest.raises(PlanFailure) as e:
         mp.plan(home, bad)
     assert e.value.failure == Failure.GOAL_IN_COLLISION
+
+
+def test_fence_check_uses_the_same_tcp_as_the_robot_model(planner, simple_scene):
+    """The fence is checked on PyBullet's forward kinematics; it must be the robot model's TCP,
+    and a configuration whose TCP leaves the fence is refused, one inside it is not."""
+    ck, robot = planner.checker, planner.robot
+    ck.sync(simple_scene)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q = robot.limits.lower + rng.random(7) * (robot.limits.upper - robot.limits.lower)
+        ck.collision(q)
+        assert np.allclose(ck.tcp_position(), robot.tcp_pose(q)[:3, 3], atol=1e-5)
+    home = robot.home_q()
+    tcp = robot.tcp_pose(home)[:3, 3]
+    old = ck.fence
+    try:
+        ck.fence = (tcp - 0.05, tcp + 0.05)
+        assert ck.collision(home) is None
+        ck.fence = (tcp + 0.01, tcp + 0.5)
+        assert (ck.collision(home) or "").startswith("fence")
+    finally:
+        ck.fence = old
