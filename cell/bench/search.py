@@ -335,6 +335,12 @@ def markdown(out) -> str:
         lines += ["", "Plan checks per bridge (the planner asked, of them failed; median planning s per bridge): "
                   + "; ".join(f"{r['designer']}: {r['plan_checks_mean']:.1f}, {r['plan_failed_mean']:.1f}, "
                               f"{r['plan_s_median']:.1f} s" for r in out["rows"]) + "."]
+    full = {k: v for k, v in out.get("tasks", {}).items() if len(v) == out["episodes"]}
+    if full:    # a lower bound on the solvable tasks over all of them, not only the ceiling subset
+        anyrow = [any(v[i] for v in full.values()) for i in range(out["episodes"])]
+        lines += ["", f"Solved by at least one designer: {sum(anyrow)}/{out['episodes']} tasks; of those, "
+                  + "; ".join(f"{k}: {sum(a and b for a, b in zip(v, anyrow))}/{sum(anyrow)}" for k, v in full.items())
+                  + "."]
     bad = sum(r["predicted_mismatch"] for r in out["rows"])
     lines += ["", f"Simulated outcome vs the independent twin: {bad} mismatches over "
               f"{sum(r['episodes'] for r in out['rows'])} designs."]
