@@ -327,11 +327,15 @@ def test_scripted_baseline_turns_a_refused_placement_into_a_no_op(model):
 
 
 def test_bench_motion_smoke(tmp_path):
-    """`cell bench search --low-level motion`: the planner is asked, the table says so."""
-    from cell.cli import main
+    """`cell bench search --low-level motion`: the planner is asked, the table says so. In a
+    process of its own: OMPL seeds its RNG once per process, and planning here would change
+    the RRT paths of every later test in this one (docs/status.md, noticed)."""
+    import subprocess
+    import sys
     md = tmp_path / "s.md"
-    rc = main(["bench", "search", "--low-level", "motion", "--episodes", "1", "--ks", "1", "--ceiling-episodes", "0",
-               "--horizon", "2", "--jobs", "1", "--md", str(md), "--png", "", "--json"])
-    assert rc == 0
+    r = subprocess.run([sys.executable, "-m", "cell.cli", "bench", "search", "--low-level", "motion", "--episodes", "1",
+                        "--ks", "1", "--ceiling-episodes", "0", "--horizon", "2", "--jobs", "1", "--md", str(md),
+                        "--png", "", "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
     text = md.read_text()
     assert "motion low level" in text and "bench:search:motion:start" in text and "Plan checks per bridge" in text
