@@ -22,7 +22,8 @@ def add_args(p):
     p.add_argument("--resume", metavar="RUN", help="resume a run: a run name or a checkpoint folder")
     p.add_argument("--steps", type=float, default=2e7, help="total env steps (default 2e7)")
     p.add_argument("--envs", type=int, default=64)
-    p.add_argument("--workers", type=int, default=0, help="rollout processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="rollout processes (default: all cores); on --resume, overrides the run's")
     p.add_argument("--steps-per-iter", type=int, default=120, help="per env, a multiple of 30")
     p.add_argument("--minibatch", type=int, default=2048)
     p.add_argument("--pmr", choices=["td", "uniform", "aux", "none"], default="td")
@@ -94,7 +95,7 @@ def _config_from_args(args):
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
-    return TrainConfig(low_level=args.low_level, release_sigma=sigma, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers,
+    return TrainConfig(low_level=args.low_level, release_sigma=sigma, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
@@ -113,7 +114,9 @@ def _check_demos(args):
 
 
 def _check_runtime(args):
-    """--device and --threads: how the learner runs, not what it learns (resume may change them)."""
+    """--device, --threads and --workers: how the run computes, not what it learns (resume may change them)."""
+    if args.workers is not None and args.workers < 0:
+        raise UsageError(f"--workers: 0 (all cores) or a positive count, got {args.workers}")
     if args.threads is not None and args.threads < 0:
         raise UsageError(f"--threads: 0 (torch's choice) or a positive count, got {args.threads}")
     if args.device and args.device.startswith("cuda"):
@@ -155,6 +158,8 @@ def run(args) -> int:
             cfg.device = args.device
         if args.threads is not None:
             cfg.threads = args.threads
+        if args.workers is not None:
+            cfg.n_workers = args.workers
         _check_demos(args)
         if args.demo_resets is not None:   # changes what the run learns from here on: the card says so
             cfg.demo_rate = args.demo_resets
