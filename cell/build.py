@@ -84,7 +84,7 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
               designer: str = "policy", config=None, serve_local=("designer", "planner", "twin"),
               display=live_display, bus=None, record: bool = True, max_steps: int = 30,
               scan: str = "perception", search: int = 1, budget: float = 30.0,
-              video: str | None = None, plan_check: bool | None = None,
+              video: str | None = None, plan_check: bool = True,
               scripted_anchor: bool | str | None = None) -> BuildResult:
     from .bus import Bus
     from .components import DesignerService, PlannerService, TwinService
@@ -115,13 +115,10 @@ def run_build(scene: Scene, policy: str, arm: str = "twin", ip: str | None = Non
         if "designer" in serve_local:
             # with the motion generator the search asks the planner for every placement it keeps
             # (a placement that stands in simulation may not plan), and tries the scripted plan first
-            motion_search = low_level == "motion" and designer != "scripted" and search > 1
-            if plan_check is None:
-                plan_check = motion_search
             if scripted_anchor is None:
                 scripted_anchor = (designer == "search") and ("first" if low_level == "motion" else True)
             feasible = None
-            if plan_check and motion_search:
+            if low_level == "motion" and designer != "scripted" and search > 1 and plan_check:
                 from .planner.service import PlanCheck
                 feasible = PlanCheck(seed=seed)
             services.append(DesignerService(bus, policy, scripted=(designer == "scripted"), search_k=search,

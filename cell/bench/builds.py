@@ -43,7 +43,7 @@ def run(args) -> int:
         r = run_build(scene, policy=args.policy or str(DEFAULT_TELEPORT_POLICY), low_level=args.low_level,
                       designer=args.designer, display=None, record=False, seed=k, search=args.search,
                       scan="ground_truth" if args.ground_truth else "perception",
-                      plan_check=False if args.no_plan_check else None,
+                      plan_check=not args.no_plan_check,
                       scripted_anchor=True if (args.policy_first and args.designer == "search") else None)
         missed = None
         if not r.verified and r.report.final_verdict is not None:   # why not: rays that found no deck

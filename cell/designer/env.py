@@ -123,8 +123,7 @@ class DesignEnv:
                 pl = None
             elif plan.placed is not None:        # the same box as the target, maybe a symmetric pose
                 pl = _Placed(pl.index, tuple(plan.placed[0]), tuple(plan.placed[1]))
-        if pl is not None and self.low_level == "clearance" and \
-                self.world.overlap(pl.index, pl.pos, pl.quat) > HELD_TOL:
+        if pl is not None and self.low_level == "clearance" and not clears(self.world, pl):
             plan_failed, pl = "transfer:GOAL_IN_COLLISION (clearance)", None
         if pl is not None:
             w = self.world
@@ -168,6 +167,12 @@ class DesignEnv:
         return self.world.read_scene()
 
 
+def clears(world: World, pl) -> bool:
+    """The clearance low level's test: block pl.index at its target sinks no more than the
+    planner's HELD_TOL into another block or a cliff."""
+    return world.overlap(pl.index, pl.pos, pl.quat) <= HELD_TOL
+
+
 class ClearanceCheck:
     """feasible(scene, placement) -> bool of the "clearance" low level, for designers that run
     outside a DesignEnv (the demonstrations): the block at its target overlaps no other block
@@ -177,8 +182,8 @@ class ClearanceCheck:
         self.world = World(profile=FAST)
 
     def __call__(self, scene: Scene, pl) -> bool:
-        self.world.load_scene(scene, redraw_restitution=False)
-        return self.world.overlap(pl.index, pl.pos, pl.quat) <= HELD_TOL
+        self.world.load_scene(scene, redraw_restitution=False, recreate=False)   # same bodies, new poses
+        return clears(self.world, pl)
 
     def close(self):
         self.world.close()

@@ -100,6 +100,7 @@ class World:
 
     def _build_static(self):
         """Physics settings, plane, table, cliffs and (full worlds) the robot; no blocks."""
+        self._probes = {}                  # block length -> probe shape (overlap); gone with a reset
         profile, full = self.profile, self.full
         self.p.setGravity(0, 0, GRAVITY)
         params = dict(fixedTimeStep=profile.dt, deterministicOverlappingPairs=1)
@@ -136,7 +137,6 @@ class World:
         """A fresh simulation (no solver history): the same state then gives the same outcome
         in any world. Cheap for training worlds (boxes only); full worlds reload meshes."""
         self.p.resetSimulation()
-        self._probes = {}
         self._build_static()
 
 
@@ -313,13 +313,12 @@ class World:
     def overlap(self, i: int, pos, quat) -> float:
         """How deep [m] block i would sink into another block or a cliff if it stood at (pos,
         quat); 0 when clear. Nothing moves: a probe shape of the block's size is queried."""
-        probes = self.__dict__.setdefault("_probes", {})
         key = round(self.lengths[i], 9)
-        if key not in probes:
-            probes[key] = self.p.createCollisionShape(p.GEOM_BOX, halfExtents=(BLOCK_HALF_W, key / 2, BLOCK_HALF_W))
+        if key not in self._probes:
+            self._probes[key] = self.p.createCollisionShape(p.GEOM_BOX, halfExtents=(BLOCK_HALF_W, key / 2, BLOCK_HALF_W))
         deepest = 0.0
         for b in [x for k, x in enumerate(self.blocks) if k != i] + list(self.cliffs):
-            for c in self.p.getClosestPoints(bodyA=b, bodyB=-1, distance=0.0, collisionShapeB=probes[key],
+            for c in self.p.getClosestPoints(bodyA=b, bodyB=-1, distance=0.0, collisionShapeB=self._probes[key],
                                              collisionShapePositionB=pos, collisionShapeOrientationB=quat):
                 deepest = max(deepest, -c[8])
         return deepest

@@ -55,6 +55,10 @@ def run(args) -> int:
         recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from).tasks)
         ns = [0]
     results, finals = [], []
+    feasible = None
+    if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
+        from ..planner.service import PlanCheck
+        feasible = PlanCheck(seed=args.seed)
     # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8)
     sigma = 10.0 if args.low_level in ("motion", "clearance") else 0.0
     with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
@@ -65,10 +69,6 @@ def run(args) -> int:
             share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
             if args.search > 1:   # counts a bridge at the first step it stands, as a build does
                 from ..designer.search import evaluate_search
-                feasible = None
-                if args.low_level == "motion":    # the search keeps only placements that plan
-                    from ..planner.service import PlanCheck
-                    feasible = PlanCheck(seed=args.seed)
                 r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
                                     budget_s=args.budget, keep_final=bool(args.png), feasible=feasible)
             else:
