@@ -39,14 +39,14 @@ class DemoPool:
     summary: dict
 
 
-def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "teleport") -> DemoPool:
+def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "teleport", repair: bool = True) -> DemoPool:
     """Tasks are drawn from the hard gap range of each N in turn and built by the quantized
     scripted designer; standing builds are kept."""
     from .baselines import Scripted
     from .env import ClearanceCheck
     rng = np.random.default_rng([seed, 11])
     states, obs, actions, built, steps = [], [], [], 0, []
-    check = ClearanceCheck() if low_level != "teleport" else None
+    check = ClearanceCheck(repair) if low_level != "teleport" else None
     with Scripted(quantize=True, feasible=check) as designer:
         for i in range(int(n_tasks)):
             n = ns[i % len(ns)]
@@ -62,6 +62,6 @@ def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "telepor
     if check is not None:
         check.close()
     summary = dict(tasks=int(n_tasks), built=built, states=len(states), pairs=len(actions),
-                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns), low_level=low_level)
+                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns), low_level=low_level, repair=repair)
     return DemoPool(states, np.asarray(obs, np.float32).reshape(len(obs), *(obs[0].shape if obs else (0, 0))),
                     np.asarray(actions, np.int64).reshape(-1, 4), summary)

@@ -72,7 +72,7 @@ class DesignEnv:
 
     def __init__(self, cfg: TaskConfig | None = None, profile: Profile = FAST, seed: int = 0,
                  max_blocks: int = MAX_BLOCKS, world: World | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0):
+                 release_sigma: float = 0.0, repair: bool = True):
         self.cfg = cfg or TaskConfig()
         self.rng = np.random.default_rng(seed)
         # "motion": every instruction must plan as an xArm7 pick-and-place first (a failed plan is
@@ -83,12 +83,15 @@ class DesignEnv:
         # HELD_TOL is not moved -- the motion generator's commonest refusal of the teleport
         # policy's placements (transfer: GOAL_IN_COLLISION, decks pushed into their neighbours).
         self.low_level = low_level
+        # repair: a target that overlaps its neighbours moves to the nearest clear pose within
+        # 1 cm sideways / 2 cm up (World.nearest_clear; the planner does the same), else no-op
+        self.repair = repair
         self.motion_prob = {}                  # N -> probability of the motion low level ("mixed")
         self.release_sigma = release_sigma
         self.planner = None
         if low_level in ("motion", "mixed"):
             from ..planner.service import MotionPlanner
-            self.planner = MotionPlanner(seed=seed).planner
+            self.planner = MotionPlanner(seed=seed, repair=repair).planner
         self.max_blocks = max_blocks
         self.world = world or World(profile=profile, seed=int(self.rng.integers(2 ** 31)))
         self.t = 0
@@ -123,8 +126,12 @@ class DesignEnv:
                 pl = None
             elif plan.placed is not None:        # the same box as the target, maybe a symmetric pose
                 pl = _Placed(pl.index, tuple(plan.placed[0]), tuple(plan.placed[1]))
-        if pl is not None and self.low_level == "clearance" and not clears(self.world, pl):
-            plan_failed, pl = "transfer:GOAL_IN_COLLISION (clearance)", None
+        if pl is not None and self.low_level == "clearance":
+            target = cleared(self.world, pl, self.repair)
+            if target is None:
+                plan_failed, pl = "transfer:GOAL_IN_COLLISION (clearance)", None
+            elif target != pl.pos:
+                pl = _Placed(pl.index, target, pl.quat)
         if pl is not None:
             w = self.world
             if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
@@ -167,10 +174,13 @@ class DesignEnv:
         return self.world.read_scene()
 
 
-def clears(world: World, pl) -> bool:
-    """The clearance low level's test: block pl.index at its target sinks no more than the
-    planner's HELD_TOL into another block or a cliff."""
-    return world.overlap(pl.index, pl.pos, pl.quat) <= HELD_TOL
+def cleared(world: World, pl, repair: bool = True):
+    """The clearance low level's target for pl: its own position when block pl.index there
+    sinks no more than the planner's HELD_TOL into another block or a cliff, else (repair) the
+    nearest such position within reach of a small move, else None."""
+    if repair:
+        return world.nearest_clear(pl.index, pl.pos, pl.quat, HELD_TOL)
+    return tuple(pl.pos) if world.overlap(pl.index, pl.pos, pl.quat) <= HELD_TOL else None
 
 
 class ClearanceCheck:
@@ -178,12 +188,13 @@ class ClearanceCheck:
     outside a DesignEnv (the demonstrations): the block at its target overlaps no other block
     or cliff by more than HELD_TOL. Holds a FAST world of its own."""
 
-    def __init__(self):
+    def __init__(self, repair: bool = True):
         self.world = World(profile=FAST)
+        self.repair = repair
 
     def __call__(self, scene: Scene, pl) -> bool:
         self.world.load_scene(scene, redraw_restitution=False, recreate=False)   # same bodies, new poses
-        return clears(self.world, pl)
+        return cleared(self.world, pl, self.repair) is not None
 
     def close(self):
         self.world.close()

@@ -66,6 +66,8 @@ class TrainConfig:
     profile: str = "fast"
     low_level: str = "teleport"          # teleport | motion | mixed (motion with p = success rate) | clearance
     release_sigma: float = 0.0           # N; the reference fine-tunes with 10
+    repair: bool = True                  # clearance/motion: a target overlapping a neighbour moves to the
+                                         # nearest clear pose (World.nearest_clear); False: the reference's no-op
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
     checkpoint_every_s: float = 300.0
@@ -118,7 +120,7 @@ class Trainer:
         self.demo = None
         if cfg.demo_rate > 0 or cfg.demo_bc_coef > 0:
             from .demos import demo_pool
-            self.demo = demo_pool(cfg.demo_tasks, cfg.seed, low_level=cfg.low_level)
+            self.demo = demo_pool(cfg.demo_tasks, cfg.seed, low_level=cfg.low_level, repair=cfg.repair)
             self.demo_summary = self.demo.summary
             self.demos = self.demo.states if cfg.demo_rate > 0 else []
             self.demo_obs = torch.as_tensor(self.demo.obs, device=self.device)
@@ -139,10 +141,10 @@ class Trainer:
         if backend == "ray":
             from .vec_env import RayVecEnv
             self.venv = RayVecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile,
-                                  cfg.seed, address, cfg.low_level, cfg.release_sigma)
+                                  cfg.seed, address, cfg.low_level, cfg.release_sigma, cfg.repair)
         else:
             self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed,
-                               cfg.low_level, cfg.release_sigma)
+                               cfg.low_level, cfg.release_sigma, cfg.repair)
 
     def _task_cfg(self) -> TaskConfig:
         scenes = tuple(self.recorded_tasks) if self.recorded else ()

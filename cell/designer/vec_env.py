@@ -23,9 +23,10 @@ def env_seeds(seed: int, idx) -> list:
 class EnvGroup:
     """Several envs in one process; every method takes/returns one entry per env."""
 
-    def __init__(self, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0):
+    def __init__(self, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True):
         from .env import DesignEnv
-        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, low_level=low_level, release_sigma=release_sigma)
+        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, low_level=low_level, release_sigma=release_sigma,
+                               repair=repair)
                      for s in seeds]
 
     def step(self, actions):
@@ -67,10 +68,10 @@ class EnvGroup:
         return [True] * len(self.envs)
 
 
-def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0):
+def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True):
     # Ctrl-C reaches the whole process group; the parent decides when the workers stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma)
+    group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma, repair)
     while True:
         cmd, arg = conn.recv()
         if cmd == "close":
@@ -151,14 +152,15 @@ class VecEnv(_Runner):
     """Worker processes (forkserver), each holding a group of envs."""
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
-                 profile: str = "fast", seed: int = 0, low_level: str = "teleport", release_sigma: float = 0.0):
+                 profile: str = "fast", seed: int = 0, low_level: str = "teleport", release_sigma: float = 0.0,
+                 repair: bool = True):
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         self.conns, self.procs = [], []
         for idx in self.split:
             a, b = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(b, cfg or TaskConfig(), profile, env_seeds(seed, idx),
-                                                     low_level, release_sigma), daemon=True)
+                                                     low_level, release_sigma, repair), daemon=True)
             proc.start()
             self.conns.append(a)
             self.procs.append(proc)
@@ -178,7 +180,7 @@ class RayVecEnv(_Runner):
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
                  profile: str = "fast", seed: int = 0, address: str | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0):
+                 release_sigma: float = 0.0, repair: bool = True):
         import ray
         if not ray.is_initialized():
             if address:
@@ -188,7 +190,8 @@ class RayVecEnv(_Runner):
         self._ray = ray
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         actor = ray.remote(num_cpus=0)(EnvGroup)     # physics-bound groups share the node's CPUs
-        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx), low_level, release_sigma)
+        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx), low_level, release_sigma,
+                                     repair)
                        for idx in self.split]
 
     def _call_all(self, cmd, args):

@@ -22,7 +22,7 @@ from ..scene import Scene
 from .failures import Failure, PlanFailure
 from .frames import inv, pos_quat, pose, trans
 from .grasps import MIN_FLANGE_Z, NAMES, SYMMETRIES, Grasp, feasible_grasps
-from .motion import CollisionChecker, MotionPlanner, PlannerSettings
+from .motion import HELD_TOL, CollisionChecker, MotionPlanner, PlannerSettings
 from .robot import Limits, Robot
 from .timing import DEFAULT_RATE, Trajectory, time_path, validate
 
@@ -87,7 +87,7 @@ class PickPlacePlanner:
 
     def __init__(self, robot: Robot | None = None, settings: PlannerSettings = PlannerSettings(),
                  limits: Limits | None = None, rate: float = DEFAULT_RATE, seed: int = 0,
-                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,)):
+                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,), repair: bool = False):
         self.robot = robot or Robot(limits=limits or Limits(), seed=seed)
         self.limits = limits or self.robot.limits
         self.checker = CollisionChecker(self.robot)
@@ -99,6 +99,10 @@ class PickPlacePlanner:
         # grasp offsets along the long axis [m]: (0,) is the reference's centre grasp; more
         # (tried after the centre) widen the reach for decks at the cliffs
         self.grasp_offsets = tuple(grasp_offsets)
+        # repair: a target whose block would sink into a neighbour moves to the nearest clear
+        # pose (World.nearest_clear: <= 1 cm sideways, <= 2 cm up); off, it fails as the
+        # reference's does (transfer: GOAL_IN_COLLISION)
+        self.repair = repair
 
     # -- the entry point -------------------------------------------------------------------
     def plan(self, scene: Scene, instruction, q_start=None) -> PlanResult:
@@ -118,6 +122,11 @@ class PickPlacePlanner:
         q0 = np.asarray(q_start if q_start is not None else
                         (scene.joints if scene.joints is not None else self.robot.home_q()), float)
         self.checker.sync(scene)
+        if self.repair:
+            target = self.robot.world.nearest_clear(ins.index, ins.pos, ins.quat, HELD_TOL)
+            if target is not None and target != tuple(ins.pos):
+                stats["repaired"] = float(np.linalg.norm(np.subtract(target, ins.pos)))
+                ins = Instruction(ins.index, target, ins.quat)
         b = scene.blocks[ins.index]
         T_block = pose(b.pos, b.quat)
         rejected = []

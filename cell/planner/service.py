@@ -67,8 +67,8 @@ class MotionPlanner:
     # 0.555 -> 0.685 with them, planning p95 still < 0.5 s)
     GRASP_OFFSETS = (0.0, 0.04, -0.04, 0.07, -0.07)
 
-    def __init__(self, seed: int = 0, fence=None):
-        self.planner = PickPlacePlanner(seed=seed, grasp_offsets=self.GRASP_OFFSETS)
+    def __init__(self, seed: int = 0, fence=None, repair: bool = True):
+        self.planner = PickPlacePlanner(seed=seed, grasp_offsets=self.GRASP_OFFSETS, repair=repair)
         if fence is None:
             from ..config import load_config
             f = load_config().fence
@@ -87,8 +87,8 @@ class PlanCheck:
     check plans for real on a planning world of its own; `checks`, `failed` and `seconds`
     count what it cost."""
 
-    def __init__(self, seed: int = 0):
-        self.planner = MotionPlanner(seed=seed).planner
+    def __init__(self, seed: int = 0, repair: bool = True):
+        self.planner = MotionPlanner(seed=seed, repair=repair).planner
         self.checks = self.failed = 0
         self.seconds = 0.0
 

@@ -19,6 +19,8 @@ driver, the verifier, the rendered camera); what differs is the `Profile`:
 """
 from __future__ import annotations
 
+import functools
+
 import math
 import os
 from dataclasses import dataclass, replace
@@ -82,6 +84,19 @@ class Camera:
     height: int = 480
     near: float = 0.05
     far: float = 3.0
+
+
+
+# target repair (World.nearest_clear): how far a placement may move to clear its neighbours
+REPAIR_SIDE, REPAIR_UP, REPAIR_STEP = 0.010, 0.020, 0.002
+
+
+@functools.lru_cache(maxsize=8)
+def _repair_grid(side: float, up: float) -> tuple:
+    """(dy, dz) offsets, nearest first (ties: the upward one first, a block set down from above)."""
+    ny, nz = int(round(side / REPAIR_STEP)), int(round(up / REPAIR_STEP))
+    cells = [(a * REPAIR_STEP, b * REPAIR_STEP) for a in range(-ny, ny + 1) for b in range(nz + 1) if a or b]
+    return tuple(sorted(cells, key=lambda d: (d[0] ** 2 + d[1] ** 2, -d[1], abs(d[0]), d[0])))
 
 
 class World:
@@ -322,6 +337,20 @@ class World:
                                              collisionShapePositionB=pos, collisionShapeOrientationB=quat):
                 deepest = max(deepest, -c[8])
         return deepest
+
+    def nearest_clear(self, i: int, pos, quat, tol: float, side: float = REPAIR_SIDE, up: float = REPAIR_UP):
+        """The target nearest to `pos` (moved at most `side` along y and `up` along +z, on a
+        REPAIR_STEP grid) where block i sinks no more than `tol` into another body; None when
+        none is. A designer's binned target (y bins are 19 mm) that pushes a deck a few mm into
+        its neighbour becomes the pose an arm would set it down at instead."""
+        if self.overlap(i, pos, quat) <= tol:
+            return tuple(pos)
+        x, y, z = pos
+        for dy, dz in _repair_grid(side, up):
+            q = (x, y + dy, z + dz)
+            if self.overlap(i, q, quat) <= tol:
+                return q
+        return None
 
     def faces(self) -> tuple:
         """Inner faces of the cliffs along y (low, high)."""

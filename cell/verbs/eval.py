@@ -23,6 +23,9 @@ def add_args(p):
     p.add_argument("--gap-max", type=float, default=HEADLINE["gap_range"][1], help="metres")
     p.add_argument("--tasks-from", metavar="DIR", help="evaluate on the initial scenes of these recordings")
     p.add_argument("--low-level", choices=["teleport", "motion", "clearance"], default="teleport")
+    p.add_argument("--strict-targets", action="store_true",
+                   help="motion/clearance: a target overlapping a neighbour is a no-op, as in the reference "
+                        "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
@@ -58,11 +61,11 @@ def run(args) -> int:
     feasible = None
     if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
         from ..planner.service import PlanCheck
-        feasible = PlanCheck(seed=args.seed)
+        feasible = PlanCheck(seed=args.seed, repair=not args.strict_targets)
     # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8)
     sigma = 10.0 if args.low_level in ("motion", "clearance") else 0.0
     with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
-                release_sigma=sigma) as venv:
+                release_sigma=sigma, repair=not args.strict_targets) as venv:
         for k, n in enumerate(ns):
             cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
@@ -77,9 +80,9 @@ def run(args) -> int:
             finals += r.get("final_states", [])
     out = summarise(results)
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
-               seed=args.seed, blocks=ns)
+               seed=args.seed, blocks=ns, repair=not args.strict_targets)
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
-           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "")
+           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
     try:
         report.write_text(json.dumps(out, indent=1))

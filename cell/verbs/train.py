@@ -54,6 +54,9 @@ def add_args(p):
                         "mixed: motion with probability = the current success rate; clearance: teleport, "
                         "but a block whose target overlaps another body is not moved (a cheap stand-in "
                         "for the planner's commonest refusal; not in the paper)")
+    p.add_argument("--strict-targets", action="store_true",
+                   help="clearance/motion: a target overlapping a neighbour is a no-op, as in the reference "
+                        "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
     p.add_argument("--release-force", type=float, default=None,
                    help="sigma of the random release force, N (default 10 with motion, else 0)")
     p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "
@@ -95,7 +98,7 @@ def _config_from_args(args):
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
-    return TrainConfig(low_level=args.low_level, release_sigma=sigma, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
+    return TrainConfig(low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,

@@ -335,17 +335,21 @@ def test_observe_scene_equals_env_observe(make_env, profile):
 
 
 def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
-    """`--low-level clearance`: a pier whose target overlaps a standing pier by more than the
-    planner's tolerance is not moved (as the motion generator refuses it); one that clears it
-    is; the teleport low level moves both."""
+    """`--low-level clearance --strict-targets`: a pier whose target overlaps a standing pier by
+    more than the planner's tolerance is not moved (as the reference's motion generator refuses
+    it); one that clears it is. With repair (the default) a 12 mm overlap moves the target to
+    the nearest clear pose, a 31 mm one (beyond the 1 cm side move) is still refused; the
+    teleport low level moves all."""
     from cell.designer.env import DesignEnv, decode, encode
     from cell.planner.motion import HELD_TOL
     from cell.scene import make_scene
     from cell.sim_twin.world import FAST
     scene = make_scene([0.2, 0.2, 0.2], gap=0.4, valley_y=0.6)
     first = encode(0, 0.514, 0.1, 1.5708)                  # a standing pier in the valley
-    for low, shift, moved in (("clearance", 2, False), ("clearance", 3, True), ("teleport", 2, True)):
-        env = DesignEnv(profile=FAST, low_level=low)
+    cases = (("clearance", False, 2, False), ("clearance", False, 3, True), ("clearance", True, 2, True),
+             ("clearance", True, 1, False), ("teleport", True, 2, True))
+    for low, repair, shift, moved in cases:
+        env = DesignEnv(profile=FAST, low_level=low, repair=repair)
         env.reset(scene=scene)
         assert env.step(first)[3]["moved"]
         a = (2, first[1] + shift, first[2], first[3])      # block 1 as a pier `shift` y bins on
@@ -354,6 +358,10 @@ def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
         deep = w.overlap(1, pl.pos, pl.quat)
         assert (deep > HELD_TOL) == (gap < -HELD_TOL), (gap, deep)   # the probe measures the overlap
         info = env.step(a)[3]
-        assert info["moved"] is moved, (low, shift, gap)
+        assert info["moved"] is moved, (low, repair, shift, gap)
         assert (info["plan_failed"] is None) is moved
+        if low == "clearance" and moved:     # where it was set down it clears its neighbour
+            y0 = w.p.getBasePositionAndOrientation(w.blocks[0])[0][1]
+            y1 = w.p.getBasePositionAndOrientation(w.blocks[1])[0][1]
+            assert y1 - y0 >= 0.05 - HELD_TOL - 1e-3, (repair, shift, y1 - y0)
         env.world.close()

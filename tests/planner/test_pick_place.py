@@ -76,3 +76,28 @@ def test_planning_world_is_left_as_the_scene(planner, simple_scene):
     before = planner.robot.world.get_state()
     planner.plan(simple_scene, PIER)
     np.testing.assert_allclose(planner.robot.world.get_state(), before)
+
+
+def test_a_target_into_a_neighbour_is_repaired_or_refused(planner, simple_scene):
+    """Strict (the reference's way), a deck set 8 mm down into the pier it rests on fails as
+    transfer: GOAL_IN_COLLISION. With repair the plan puts it at the nearest clear pose, within
+    1 cm of the instruction and clear of the pier; 40 mm in is beyond repair and fails."""
+    import copy
+    from cell.planner.motion import HELD_TOL
+    from cell.planner.pick_place import PickPlacePlanner
+    scene = copy.deepcopy(simple_scene)
+    scene.blocks[0].pos, scene.blocks[0].quat = PIER[1], PIER[2]      # top face at z = 0.2
+    into = (1, (1.3, 0.6, 0.225 - 0.008), (0, 0, 0, 1))
+    r = planner.plan(scene, into)
+    assert not r.ok and r.failure == Failure.GOAL_IN_COLLISION and r.phase == "transfer"
+    fixer = PickPlacePlanner(seed=0, repair=True)
+    try:
+        r = fixer.plan(scene, into)
+        assert r.ok, (r.failure, r.phase, r.detail)
+        moved = np.subtract(r.placed[0], into[1])
+        assert 0 < r.stats["repaired"] <= 0.0103 and np.linalg.norm(moved) == pytest.approx(r.stats["repaired"])
+        assert r.placed[0][2] - 0.225 >= -HELD_TOL - 1e-9
+        r = fixer.plan(scene, (1, (1.3, 0.6, 0.225 - 0.04), (0, 0, 0, 1)))
+        assert not r.ok and r.failure == Failure.GOAL_IN_COLLISION
+    finally:
+        fixer.robot.world.close()
