@@ -1,9 +1,14 @@
 """`cell bench plan`: the motion generator against the reference planner settings, side by side.
 
-Instructions come from a scripted source until a trained designer exists: on tasks with 7
-blocks and gaps 0.55-0.75 m, a mix of designer-like resting placements (standing piers in
-the valley, decks lying on a cliff top at z 0.225 reaching into the valley, blocks lying on
-top of a pier or a deck built first) and random ones from the designer's action range.
+Instructions come from the shipped designer (`--source policy`, the default): its evaluation
+episodes on the headline tasks (7 blocks, gaps 0.55-0.75 m, argmax, the clearance low level),
+every move it asks in order (a refused ask repeated on an unchanged state counted once), each
+marked stable, unstable (it fell or was pushed away when teleported) or refused (it overlaps a
+neighbour beyond repair); the twin's rest error is judged on the stable ones. Or
+from a scripted source (`--source scripted`, the figures before a designer existed): a mix of
+designer-like resting placements (standing piers in the valley, decks lying on a cliff top at
+z 0.225 reaching into the valley, blocks lying on top of a pier or a deck built first) and
+random ones from the designer's action range.
 Each instruction is planned twice from the home configuration — ours (straight line, then
 time-limited RRT-Connect) and the reference's settings (FACTS §7: straight line, then 3 x
 RRT-Connect of 20 iterations, 0.05 rad, no time limit) — with the same IK, grasps, timing
@@ -15,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -39,6 +45,10 @@ def add_args(p):
     p.add_argument("--no-reference", action="store_true", help="skip the reference planner settings")
     p.add_argument("--grasp-offsets", default="0", help="comma-separated grasp offsets along the block's long "
                    "axis [m] for our planner (0 = the reference's centre grasp), e.g. 0,0.04,-0.04,0.07,-0.07")
+    p.add_argument("--source", choices=["policy", "scripted"], default="policy", help="where instructions come from")
+    p.add_argument("--policy", default=None, help="designer for --source policy (default: the shipped one)")
+    p.add_argument("--repair", action="store_true", help="our planner repairs targets that overlap a neighbour "
+                   "(as the cell's planner does; the twin error is then measured from the repaired target)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -104,6 +114,49 @@ def make_instructions(n: int, seed: int = 0) -> list:
     return out
 
 
+def policy_instructions(policy, n: int, seed: int = 0) -> list:
+    """[(scene, (index, pos, quat), "policy")]: the moves `policy` asks in its evaluation
+    episodes (argmax, headline tasks, clearance low level with repair), reproducible."""
+    import torch
+    from ..designer.env import HORIZON, DesignEnv
+    from ..designer.evaluate import EVAL_SEED_BASE
+    from ..designer.policy_file import load_policy
+    from ..tasks import HEADLINE
+    model, _ = load_policy(policy)
+    env = DesignEnv(TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]), seed=EVAL_SEED_BASE + seed,
+                    low_level="clearance")
+    out = []
+    try:
+        while len(out) < n:
+            obs, last = env.reset(), None
+            for _ in range(HORIZON):
+                with torch.no_grad():
+                    a, _, _ = model.act(torch.as_tensor(obs[None]), deterministic=True)
+                a = tuple(int(x) for x in a[0])
+                pl = decode(a)
+                scene = env.scene()
+                obs, _, _, info = env.step(a)
+                if pl is None or pl.index >= env.n or a == last or len(out) >= n:
+                    last = a if not info["moved"] else None
+                    continue
+                out.append((scene, (pl.index, tuple(pl.pos), tuple(pl.quat)), _policy_kind(env, pl, info)))
+                last = a if not info["moved"] else None
+    finally:
+        env.world.close()
+    return out
+
+
+def _policy_kind(env, pl, info) -> str:
+    """"policy" when the ask stood where it was put (within the repair's reach and 3 degrees,
+    teleported and settled: a physically stable placement), "policy_unstable" when it fell or
+    was pushed away, "policy_refused" when no clear pose was near it."""
+    if info["plan_failed"]:
+        return "policy_refused"
+    pos, quat = env.world.p.getBasePositionAndOrientation(env.world.blocks[pl.index])
+    dp, da = pose_error(pos, quat, pl.pos, pl.quat)
+    return "policy" if dp < 0.025 and da < ANG_OK else "policy_unstable"
+
+
 # -- measuring -------------------------------------------------------------------------------------
 def pose_error(pos, quat, target_pos, target_quat) -> tuple:
     """(position error m, angle error rad), the angle up to the block's 8 symmetries."""
@@ -146,14 +199,21 @@ def run(args) -> int:
     if args.instructions < 1:
         raise UsageError("--instructions: need at least 1")
     t_start = time.perf_counter()
-    cases = make_instructions(args.instructions, args.seed)
+    if args.source == "policy":
+        from ..verbs.build import default_policy
+        folder = default_policy(args.policy)
+        if not (Path(folder) / "policy.json").exists():
+            raise UsageError(f"--policy {folder}: no policy.json there (or use --source scripted)")
+        cases = policy_instructions(folder, args.instructions, args.seed)
+    else:
+        cases = make_instructions(args.instructions, args.seed)
     robot = Robot(seed=args.seed)
     try:
         offsets = tuple(float(x) for x in str(args.grasp_offsets).split(","))
     except ValueError:
         raise UsageError(f"--grasp-offsets: not a list of numbers: {args.grasp_offsets}") from None
     ours = PickPlacePlanner(robot, PlannerSettings(time_limit=args.time_limit), rate=args.rate, seed=args.seed,
-                            grasp_offsets=offsets)
+                            grasp_offsets=offsets, repair=args.repair)
     ref = None if args.no_reference else PickPlacePlanner(robot, REFERENCE_SETTINGS, rate=args.rate, seed=args.seed)
     arm = None if args.no_twin else TwinArm(release_sigma=args.release_sigma, seed=args.seed, home=robot.home_q())
     res_ours, res_ref, errs, exec_fail, exec_detail = [], [], [], {}, []
@@ -174,10 +234,17 @@ def run(args) -> int:
             continue
         pos, quat = arm.p.getBasePositionAndOrientation(arm.world.blocks[ins[0]])
         errs.append((kind, *pose_error(pos, quat, r.instruction.pos, r.instruction.quat)))
-    report = dict(instructions=len(cases), kinds={k: sum(c[2] == k for c in cases) for k in KINDS})
+    kinds = tuple(dict.fromkeys(c[2] for c in cases))
+    report = dict(instructions=len(cases), source=args.source, kinds={k: sum(c[2] == k for c in cases) for k in kinds})
+    if args.source == "policy":
+        report["policy"] = str(folder)
+    if args.repair:
+        moved = [r.stats["repaired"] for r in res_ours if "repaired" in r.stats]
+        report["ours_repaired_fraction"] = round(len(moved) / len(res_ours), 4)
+        report["ours_repair_cm_median"] = _pct(np.multiply(moved, 100), 50)
     report.update(_summary(res_ours, "ours"))
     for name, res in (("ours", res_ours), ("ref", res_ref)):
-        for k in KINDS:
+        for k in kinds:
             sel = [r for r, c in zip(res, cases) if c[2] == k]
             if sel:
                 report[f"{name}_success_rate_{k}"] = round(sum(r.ok for r in sel) / len(sel), 4)
@@ -198,14 +265,14 @@ def run(args) -> int:
         report["twin_ang_err_deg_p95"] = _pct(np.degrees(da), 95)
         within = [a < POS_OK and b < ANG_OK for a, b in zip(dp, da)]
         report["twin_within_1cm_3deg"] = round(float(np.mean(within)), 4) if within else None
-        for k in KINDS + ("designer_like",):
+        for k in kinds + ("designer_like",):
             w = [a < POS_OK and b < ANG_OK for kk, a, b in errs
-                 if kk == k or (k == "designer_like" and kk != "random")]
+                 if kk == k or (k == "designer_like" and kk not in ("random", "policy_unstable", "policy_refused"))]
             if w:
                 report[f"twin_within_1cm_3deg_{k}"] = round(float(np.mean(w)), 4)
         arm.close()
     report["ours_settings"] = (f"straight, then RRT-Connect {args.time_limit} s x {ours.settings.attempts}, 0.02 rad, "
-                               f"grasp offsets {list(offsets)}")
+                               f"grasp offsets {list(offsets)}" + (", target repair" if args.repair else ""))
     report["ref_settings"] = "straight, then RRT-Connect 20 iterations x 3, 0.05 rad, no time limit"
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     robot.world.close()

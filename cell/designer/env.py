@@ -72,7 +72,7 @@ class DesignEnv:
 
     def __init__(self, cfg: TaskConfig | None = None, profile: Profile = FAST, seed: int = 0,
                  max_blocks: int = MAX_BLOCKS, world: World | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0, repair: bool = True):
+                 release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0):
         self.cfg = cfg or TaskConfig()
         self.rng = np.random.default_rng(seed)
         # "motion": every instruction must plan as an xArm7 pick-and-place first (a failed plan is
@@ -86,6 +86,10 @@ class DesignEnv:
         # repair: a target that overlaps its neighbours moves to the nearest clear pose within
         # 1 cm sideways / 2 cm up (World.nearest_clear; the planner does the same), else no-op
         self.repair = repair
+        # refusal_penalty (a departure from the paper, default 0): subtracted from the reward of
+        # a step whose placement the low level refused. A refusal is a no-op, so its advantage
+        # is only -(1 - gamma) V(s) ~ -0.01: too faint for the policy to learn to stop asking.
+        self.refusal_penalty = refusal_penalty
         self.motion_prob = {}                  # N -> probability of the motion low level ("mixed")
         self.release_sigma = release_sigma
         self.planner = None
@@ -151,7 +155,8 @@ class DesignEnv:
         truncated = self.t >= HORIZON
         info = dict(success=success, substeps=substeps, moved=pl is not None, out_of_reach=oor, plan_failed=plan_failed,
                     skyline=pad_skyline(heights), n=self.n, restarted=self.restarted)
-        return self.observe(), REWARD * success, truncated, info
+        reward = REWARD * success - (self.refusal_penalty if plan_failed else 0.0)
+        return self.observe(), reward, truncated, info
 
     # -- views ---------------------------------------------------------------------------------
     def faces(self):

@@ -68,6 +68,7 @@ class TrainConfig:
     release_sigma: float = 0.0           # N; the reference fine-tunes with 10
     repair: bool = True                  # clearance/motion: a target overlapping a neighbour moves to the
                                          # nearest clear pose (World.nearest_clear); False: the reference's no-op
+    refusal_penalty: float = 0.0         # subtracted from a refused step's reward (env.py; 0 = the paper's)
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
     checkpoint_every_s: float = 300.0
@@ -141,10 +142,11 @@ class Trainer:
         if backend == "ray":
             from .vec_env import RayVecEnv
             self.venv = RayVecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile,
-                                  cfg.seed, address, cfg.low_level, cfg.release_sigma, cfg.repair)
+                                  cfg.seed, address, cfg.low_level, cfg.release_sigma, cfg.repair,
+                                  cfg.refusal_penalty)
         else:
             self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed,
-                               cfg.low_level, cfg.release_sigma, cfg.repair)
+                               cfg.low_level, cfg.release_sigma, cfg.repair, cfg.refusal_penalty)
 
     def _task_cfg(self) -> TaskConfig:
         scenes = tuple(self.recorded_tasks) if self.recorded else ()

@@ -23,10 +23,11 @@ def env_seeds(seed: int, idx) -> list:
 class EnvGroup:
     """Several envs in one process; every method takes/returns one entry per env."""
 
-    def __init__(self, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True):
+    def __init__(self, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True,
+                 refusal_penalty=0.0):
         from .env import DesignEnv
         self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, low_level=low_level, release_sigma=release_sigma,
-                               repair=repair)
+                               repair=repair, refusal_penalty=refusal_penalty)
                      for s in seeds]
 
     def step(self, actions):
@@ -68,10 +69,10 @@ class EnvGroup:
         return [True] * len(self.envs)
 
 
-def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True):
+def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True, refusal_penalty=0.0):
     # Ctrl-C reaches the whole process group; the parent decides when the workers stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma, repair)
+    group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma, repair, refusal_penalty)
     while True:
         cmd, arg = conn.recv()
         if cmd == "close":
@@ -153,14 +154,15 @@ class VecEnv(_Runner):
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
                  profile: str = "fast", seed: int = 0, low_level: str = "teleport", release_sigma: float = 0.0,
-                 repair: bool = True):
+                 repair: bool = True, refusal_penalty: float = 0.0):
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         self.conns, self.procs = [], []
         for idx in self.split:
             a, b = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(b, cfg or TaskConfig(), profile, env_seeds(seed, idx),
-                                                     low_level, release_sigma, repair), daemon=True)
+                                                     low_level, release_sigma, repair, refusal_penalty),
+                               daemon=True)
             proc.start()
             self.conns.append(a)
             self.procs.append(proc)
@@ -180,7 +182,7 @@ class RayVecEnv(_Runner):
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
                  profile: str = "fast", seed: int = 0, address: str | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0, repair: bool = True):
+                 release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0):
         import ray
         if not ray.is_initialized():
             if address:
@@ -191,7 +193,7 @@ class RayVecEnv(_Runner):
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         actor = ray.remote(num_cpus=0)(EnvGroup)     # physics-bound groups share the node's CPUs
         self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx), low_level, release_sigma,
-                                     repair)
+                                     repair, refusal_penalty)
                        for idx in self.split]
 
     def _call_all(self, cmd, args):

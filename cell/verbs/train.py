@@ -6,6 +6,8 @@ optimisers, counters, curriculum, RNGs, the top of the PMR store) that is fit to
 """
 from __future__ import annotations
 
+import math
+
 import json
 import signal
 import sys
@@ -57,6 +59,9 @@ def add_args(p):
     p.add_argument("--strict-targets", action="store_true",
                    help="clearance/motion: a target overlapping a neighbour is a no-op, as in the reference "
                         "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
+    p.add_argument("--refusal-penalty", type=float, default=0.0, metavar="R",
+                   help="subtracted from the reward of a step whose placement the low level refused (a "
+                        "departure from the paper, default 0; the success reward is 0.1 per step)")
     p.add_argument("--release-force", type=float, default=None,
                    help="sigma of the random release force, N (default 10 with motion, else 0)")
     p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "
@@ -98,7 +103,8 @@ def _config_from_args(args):
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
-    return TrainConfig(low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
+    return TrainConfig(low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
+                       refusal_penalty=args.refusal_penalty, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
@@ -114,6 +120,8 @@ def _check_demos(args):
         raise UsageError(f"--demo-bc: a weight >= 0, got {args.demo_bc}")
     if args.demo_tasks is not None and args.demo_tasks < 1:
         raise UsageError(f"--demo-tasks: a positive count, got {args.demo_tasks}")
+    if not (math.isfinite(args.refusal_penalty) and args.refusal_penalty >= 0):
+        raise UsageError(f"--refusal-penalty: a reward >= 0, got {args.refusal_penalty}")
 
 
 def _check_runtime(args):

@@ -360,6 +360,9 @@ def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
         info = env.step(a)[3]
         assert info["moved"] is moved, (low, repair, shift, gap)
         assert (info["plan_failed"] is None) is moved
+        if low == "clearance" and not moved:     # a refusal costs only when a penalty is set
+            env.refusal_penalty = 0.03
+            assert env.step(a)[1] == pytest.approx(-0.03) and env.step((0, 0, 0, 0))[1] == 0.0
         if low == "clearance" and moved:     # where it was set down it clears its neighbour
             y0 = w.p.getBasePositionAndOrientation(w.blocks[0])[0][1]
             y1 = w.p.getBasePositionAndOrientation(w.blocks[1])[0][1]

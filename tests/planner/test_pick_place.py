@@ -101,3 +101,18 @@ def test_a_target_into_a_neighbour_is_repaired_or_refused(planner, simple_scene)
         assert not r.ok and r.failure == Failure.GOAL_IN_COLLISION
     finally:
         fixer.robot.world.close()
+
+
+def test_bench_plan_takes_its_instructions_from_the_shipped_designer():
+    """`cell bench plan --source policy`: the designer's own asks on headline tasks, each with
+    the scene it was asked in and a stability mark, reproducible from the seed."""
+    from cell.bench.plan import policy_instructions
+    from cell.paths import DEFAULT_POLICY
+    a = policy_instructions(DEFAULT_POLICY, 12, seed=0)
+    b = policy_instructions(DEFAULT_POLICY, 12, seed=0)
+    assert len(a) == 12
+    assert {k for _, _, k in a} <= {"policy", "policy_unstable", "policy_refused"}
+    assert "policy" in {k for _, _, k in a}
+    for (sa, ia, ka), (sb, ib, kb) in zip(a, b):
+        assert ia == ib and ka == kb and len(sa.blocks) == 7
+        assert 0 <= ia[0] < 7 and np.isfinite(ia[1]).all()
