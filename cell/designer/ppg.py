@@ -226,7 +226,7 @@ class Trainer:
         if cfg.low_level == "mixed":    # FACTS §7: motion with probability = current success for that N
             self.venv.set_motion_prob({n: float(np.mean(d)) if d else 0.0 for n, d in self.recent.items()})
         episodes = collections.defaultdict(list)
-        restarts, demo_starts, demo_outcomes = 0, 0, []
+        restarts, demo_starts, demo_outcomes, refused = 0, 0, [], 0
         for t in range(S):
             if t % HORIZON == 0:                               # every env starts a new episode
                 starts, demo = [], np.zeros(E, bool)
@@ -247,6 +247,7 @@ class Trainer:
             acts = a.cpu().numpy()
             nobs, rew, trunc, infos, new_states = self.venv.step(acts)
             succ = np.array([i["success"] for i in infos])
+            refused += sum(bool(i["plan_failed"]) for i in infos)
             if trunc[0]:   # bootstrapped time limit: add gamma V(terminal obs) to the last reward
                 rew = rew + cfg.gamma * self._values(nobs)
                 for e in range(E):
@@ -269,6 +270,7 @@ class Trainer:
             self.recent.setdefault(n, collections.deque(maxlen=100)).extend(outcomes)
         buf["episode_success"] = {n: float(np.mean(o)) for n, o in episodes.items()}
         buf["restart_fraction"] = restarts / (E * S / HORIZON)
+        buf["refused_fraction"] = refused / (E * S)        # steps whose placement the low level refused
         if self.demos:
             buf["demo_fraction"] = demo_starts / (E * S / HORIZON)
             buf["demo_success"] = float(np.mean(demo_outcomes)) if demo_outcomes else float("nan")
@@ -360,7 +362,7 @@ class Trainer:
     # -- Prioritized Memory Resets --------------------------------------------------------------
     def pmr_hook(self, roll) -> dict:
         cfg, st = self.cfg, self.store
-        stats = dict(restart_fraction=roll["restart_fraction"],
+        stats = dict(restart_fraction=roll["restart_fraction"], refused_fraction=roll["refused_fraction"],
                      **{f"success_{n}": s for n, s in roll["episode_success"].items()},
                      **{k: roll[k] for k in ("demo_fraction", "demo_success") if k in roll})
         if cfg.pmr == "none":

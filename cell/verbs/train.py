@@ -305,6 +305,7 @@ def _progress(trainer, cfg, stats, t0, start_steps):
     print(f"[{bar:20s}] it {trainer.iter} {trainer.env_steps / 1e6:.2f}M/{cfg.total_steps / 1e6:.0f}M "
           f"{rate:.0f} st/s ETA {left / 3600:.1f} h | {succ} {ev} "
           + (f"demo={stats['demo_success']:.2f} " if "demo_success" in stats else "")
+          + (f"refused={stats['refused_fraction']:.2f} " if stats.get("refused_fraction") else "")
           + (f"bc={stats['demo_bc_nll']:.1f} " if "demo_bc_nll" in stats else "")
           + f"pmr {stats.get('pmr_size', 0)} "
           f"ent {stats.get('entropy', 0):.2f}", file=sys.stderr, flush=True)
