@@ -27,8 +27,11 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, keep_final: bool = False) -> dict:
-    """Run `episodes` evaluation episodes on the vectorised envs with argmax actions."""
+def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, keep_final: bool = False,
+                 sample: bool = False) -> dict:
+    """Run `episodes` evaluation episodes on the vectorised envs with argmax actions (the
+    paper's protocol), or actions sampled from the policy (`sample`, seeded: reproducible)."""
+    gen = torch.Generator().manual_seed(EVAL_SEED_BASE + seed) if sample else None
     venv.set_cfg(cfg)
     venv.seed(EVAL_SEED_BASE + seed)
     results, finals = [], []
@@ -37,7 +40,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
         succ = np.zeros(len(ns), bool)
         for _ in range(HORIZON):
             with torch.no_grad():
-                a, _, _ = model.act(torch.as_tensor(obs), deterministic=True)
+                a, _, _ = model.act(torch.as_tensor(obs), deterministic=not sample, generator=gen)
             obs, _, _, infos, states = venv.step(a.numpy())
             succ = np.array([i["success"] for i in infos])
         for e in range(len(ns)):

@@ -26,6 +26,8 @@ def add_args(p):
     p.add_argument("--strict-targets", action="store_true",
                    help="motion/clearance: a target overlapping a neighbour is a no-op, as in the reference "
                         "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
+    p.add_argument("--sample", action="store_true",
+                   help="sample actions from the policy (seeded) instead of the paper's argmax")
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
@@ -75,14 +77,15 @@ def run(args) -> int:
                 r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
                                     budget_s=args.budget, keep_final=bool(args.png), feasible=feasible)
             else:
-                r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png))
+                r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
+                                 sample=args.sample)
             results += r["outcomes"]
             finals += r.get("final_states", [])
     out = summarise(results)
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
-               seed=args.seed, blocks=ns, repair=not args.strict_targets)
+               seed=args.seed, blocks=ns, repair=not args.strict_targets, actions="sampled" if args.sample else "argmax")
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
-           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "")
+           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "") + ("-sampled" if args.sample else "")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
     try:
         report.write_text(json.dumps(out, indent=1))

@@ -1,0 +1,34 @@
+"""Evaluation: the paper's argmax protocol, and seeded sampling that reproduces."""
+import torch
+
+from cell.designer.evaluate import run_episodes
+from cell.designer.policy_file import load_policy
+from cell.designer.vec_env import VecEnv
+from cell.paths import DEFAULT_POLICY
+from cell.tasks import HEADLINE, TaskConfig
+
+
+def test_sampled_evaluation_is_seeded_and_differs_from_argmax():
+    model, _ = load_policy(DEFAULT_POLICY)
+    cfg = TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"])
+    seen = []
+    with VecEnv(2, 1, low_level="clearance") as venv:
+        for sample in (True, True, False):
+            calls = []
+            real = model.act
+
+            def spy(obs, deterministic=False, generator=None):
+                calls.append(deterministic)
+                a, lp, v = real(obs, deterministic=deterministic, generator=generator)
+                seen.append(a.clone())
+                return a, lp, v
+            model.act = spy
+            try:
+                r = run_episodes(model, venv, cfg, 2, seed=3, sample=sample)
+            finally:
+                model.act = real
+            assert set(calls) == {not sample} and r["episodes"] == 2
+    n = len(seen) // 3
+    first, again, argmax = seen[:n], seen[n:2 * n], seen[2 * n:]
+    assert all(torch.equal(a, b) for a, b in zip(first, again))          # same seed, same actions
+    assert not all(torch.equal(a, b) for a, b in zip(first, argmax))     # sampling is not the argmax
