@@ -37,7 +37,7 @@ def main(argv=None) -> int:
         print("refusals: --tasks must be >= 1", file=sys.stderr)
         return 2
     model, _ = load_policy(a.policy)
-    planner = MotionPlanner(seed=a.seed).planner
+    planner = MotionPlanner(seed=a.seed, repair=False).planner   # the refusals before any target repair
     probe = World(profile=FAST)
     asked = []
 
