@@ -136,11 +136,9 @@ def policy_instructions(policy, n: int, seed: int = 0) -> list:
                 pl = decode(a)
                 scene = env.scene()
                 obs, _, _, info = env.step(a)
-                if pl is None or pl.index >= env.n or a == last or len(out) >= n:
-                    last = a if not info["moved"] else None
-                    continue
-                out.append((scene, (pl.index, tuple(pl.pos), tuple(pl.quat)), _policy_kind(env, pl, info)))
-                last = a if not info["moved"] else None
+                if pl is not None and pl.index < env.n and a != last and len(out) < n:
+                    out.append((scene, (pl.index, tuple(pl.pos), tuple(pl.quat)), _policy_kind(env, pl, info)))
+                last = None if info["moved"] else a      # an unmoved ask repeats on the same state
     finally:
         env.world.close()
     return out

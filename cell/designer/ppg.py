@@ -139,14 +139,15 @@ class Trainer:
     # -- the environment ------------------------------------------------------------------------
     def open_envs(self, backend: str = "local", address: str | None = None):
         cfg = self.cfg
+        env_kw = dict(low_level=cfg.low_level, release_sigma=cfg.release_sigma, repair=cfg.repair,
+                      refusal_penalty=cfg.refusal_penalty)
         if backend == "ray":
             from .vec_env import RayVecEnv
             self.venv = RayVecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile,
-                                  cfg.seed, address, cfg.low_level, cfg.release_sigma, cfg.repair,
-                                  cfg.refusal_penalty)
+                                  cfg.seed, address, **env_kw)
         else:
             self.venv = VecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile, cfg.seed,
-                               cfg.low_level, cfg.release_sigma, cfg.repair, cfg.refusal_penalty)
+                               **env_kw)
 
     def _task_cfg(self) -> TaskConfig:
         scenes = tuple(self.recorded_tasks) if self.recorded else ()

@@ -23,12 +23,10 @@ def env_seeds(seed: int, idx) -> list:
 class EnvGroup:
     """Several envs in one process; every method takes/returns one entry per env."""
 
-    def __init__(self, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True,
-                 refusal_penalty=0.0):
+    def __init__(self, cfg, profile_name, seeds, env_kw=None):
         from .env import DesignEnv
-        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, low_level=low_level, release_sigma=release_sigma,
-                               repair=repair, refusal_penalty=refusal_penalty)
-                     for s in seeds]
+        # env_kw: DesignEnv's low-level options (low_level, release_sigma, repair, refusal_penalty)
+        self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, **(env_kw or {})) for s in seeds]
 
     def step(self, actions):
         out = []
@@ -69,10 +67,10 @@ class EnvGroup:
         return [True] * len(self.envs)
 
 
-def _worker(conn, cfg, profile_name, seeds, low_level="teleport", release_sigma=0.0, repair=True, refusal_penalty=0.0):
+def _worker(conn, cfg, profile_name, seeds, env_kw):
     # Ctrl-C reaches the whole process group; the parent decides when the workers stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    group = EnvGroup(cfg, profile_name, seeds, low_level, release_sigma, repair, refusal_penalty)
+    group = EnvGroup(cfg, profile_name, seeds, env_kw)
     while True:
         cmd, arg = conn.recv()
         if cmd == "close":
@@ -153,16 +151,14 @@ class VecEnv(_Runner):
     """Worker processes (forkserver), each holding a group of envs."""
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
-                 profile: str = "fast", seed: int = 0, low_level: str = "teleport", release_sigma: float = 0.0,
-                 repair: bool = True, refusal_penalty: float = 0.0):
+                 profile: str = "fast", seed: int = 0, **env_kw):
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         self.conns, self.procs = [], []
         for idx in self.split:
             a, b = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(b, cfg or TaskConfig(), profile, env_seeds(seed, idx),
-                                                     low_level, release_sigma, repair, refusal_penalty),
-                               daemon=True)
+                                                     env_kw), daemon=True)
             proc.start()
             self.conns.append(a)
             self.procs.append(proc)
@@ -181,8 +177,7 @@ class RayVecEnv(_Runner):
     """The same runner with each env group a Ray actor (an existing cluster via `address`)."""
 
     def __init__(self, n_envs: int, n_workers: int | None = None, cfg: TaskConfig | None = None,
-                 profile: str = "fast", seed: int = 0, address: str | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0):
+                 profile: str = "fast", seed: int = 0, address: str | None = None, **env_kw):
         import ray
         if not ray.is_initialized():
             if address:
@@ -192,8 +187,7 @@ class RayVecEnv(_Runner):
         self._ray = ray
         self._setup(n_envs, n_workers or os.cpu_count() or 1)
         actor = ray.remote(num_cpus=0)(EnvGroup)     # physics-bound groups share the node's CPUs
-        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx), low_level, release_sigma,
-                                     repair, refusal_penalty)
+        self.actors = [actor.remote(cfg or TaskConfig(), profile, env_seeds(seed, idx), env_kw)
                        for idx in self.split]
 
     def _call_all(self, cmd, args):
