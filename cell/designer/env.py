@@ -72,7 +72,8 @@ class DesignEnv:
 
     def __init__(self, cfg: TaskConfig | None = None, profile: Profile = FAST, seed: int = 0,
                  max_blocks: int = MAX_BLOCKS, world: World | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0):
+                 release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0,
+                 reach_penalty: float = 0.0):
         self.cfg = cfg or TaskConfig()
         self.rng = np.random.default_rng(seed)
         # "motion": every instruction must plan as an xArm7 pick-and-place first (a failed plan is
@@ -90,6 +91,10 @@ class DesignEnv:
         # a step whose placement the low level refused. A refusal is a no-op, so its advantage
         # is only -(1 - gamma) V(s) ~ -0.01: too faint for the policy to learn to stop asking.
         self.refusal_penalty = refusal_penalty
+        # reach_penalty (a departure too, default 0): subtracted when a move is out of reach and
+        # the block goes back to its slot. The argmax policy's commonest loop unbuilt is "place a
+        # block, then send it back" (bench/stuck.py), which otherwise costs nothing.
+        self.reach_penalty = reach_penalty
         self.motion_prob = {}                  # N -> probability of the motion low level ("mixed")
         self.release_sigma = release_sigma
         self.planner = None
@@ -155,7 +160,7 @@ class DesignEnv:
         truncated = self.t >= HORIZON
         info = dict(success=success, substeps=substeps, moved=pl is not None, out_of_reach=oor, plan_failed=plan_failed,
                     skyline=pad_skyline(heights), n=self.n, restarted=self.restarted)
-        reward = REWARD * success - (self.refusal_penalty if plan_failed else 0.0)
+        reward = REWARD * success - (self.refusal_penalty if plan_failed else 0.0) - (self.reach_penalty if oor else 0.0)
         return self.observe(), reward, truncated, info
 
     # -- views ---------------------------------------------------------------------------------

@@ -69,6 +69,7 @@ class TrainConfig:
     repair: bool = True                  # clearance/motion: a target overlapping a neighbour moves to the
                                          # nearest clear pose (World.nearest_clear); False: the reference's no-op
     refusal_penalty: float = 0.0         # subtracted from a refused step's reward (env.py; 0 = the paper's)
+    reach_penalty: float = 0.0           # subtracted from an out-of-reach step's reward (env.py; 0 = the paper's)
     eval_every: int = 10                 # iterations; 0 disables
     eval_episodes: int = 64              # per N
     checkpoint_every_s: float = 300.0
@@ -140,7 +141,7 @@ class Trainer:
     def open_envs(self, backend: str = "local", address: str | None = None):
         cfg = self.cfg
         env_kw = dict(low_level=cfg.low_level, release_sigma=cfg.release_sigma, repair=cfg.repair,
-                      refusal_penalty=cfg.refusal_penalty)
+                      refusal_penalty=cfg.refusal_penalty, reach_penalty=cfg.reach_penalty)
         if backend == "ray":
             from .vec_env import RayVecEnv
             self.venv = RayVecEnv(cfg.n_envs, cfg.n_workers or os.cpu_count(), self._task_cfg(), cfg.profile,
@@ -227,7 +228,7 @@ class Trainer:
         if cfg.low_level == "mixed":    # FACTS §7: motion with probability = current success for that N
             self.venv.set_motion_prob({n: float(np.mean(d)) if d else 0.0 for n, d in self.recent.items()})
         episodes = collections.defaultdict(list)
-        restarts, demo_starts, demo_outcomes, refused = 0, 0, [], 0
+        restarts, demo_starts, demo_outcomes, refused, oor = 0, 0, [], 0, 0
         for t in range(S):
             if t % HORIZON == 0:                               # every env starts a new episode
                 starts, demo = [], np.zeros(E, bool)
@@ -249,6 +250,7 @@ class Trainer:
             nobs, rew, trunc, infos, new_states = self.venv.step(acts)
             succ = np.array([i["success"] for i in infos])
             refused += sum(bool(i["plan_failed"]) for i in infos)
+            oor += sum(bool(i["out_of_reach"]) for i in infos)
             if trunc[0]:   # bootstrapped time limit: add gamma V(terminal obs) to the last reward
                 rew = rew + cfg.gamma * self._values(nobs)
                 for e in range(E):
@@ -272,6 +274,7 @@ class Trainer:
         buf["episode_success"] = {n: float(np.mean(o)) for n, o in episodes.items()}
         buf["restart_fraction"] = restarts / (E * S / HORIZON)
         buf["refused_fraction"] = refused / (E * S)        # steps whose placement the low level refused
+        buf["out_of_reach_fraction"] = oor / (E * S)       # steps that sent a block back to its slot
         if self.demos:
             buf["demo_fraction"] = demo_starts / (E * S / HORIZON)
             buf["demo_success"] = float(np.mean(demo_outcomes)) if demo_outcomes else float("nan")
@@ -364,6 +367,7 @@ class Trainer:
     def pmr_hook(self, roll) -> dict:
         cfg, st = self.cfg, self.store
         stats = dict(restart_fraction=roll["restart_fraction"], refused_fraction=roll["refused_fraction"],
+                     out_of_reach_fraction=roll["out_of_reach_fraction"],
                      **{f"success_{n}": s for n, s in roll["episode_success"].items()},
                      **{k: roll[k] for k in ("demo_fraction", "demo_success") if k in roll})
         if cfg.pmr == "none":

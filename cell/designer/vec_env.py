@@ -25,7 +25,8 @@ class EnvGroup:
 
     def __init__(self, cfg, profile_name, seeds, env_kw=None):
         from .env import DesignEnv
-        # env_kw: DesignEnv's low-level options (low_level, release_sigma, repair, refusal_penalty)
+        # env_kw: DesignEnv's low-level options (low_level, release_sigma, repair, refusal_penalty,
+        # reach_penalty)
         self.envs = [DesignEnv(cfg, PROFILES[profile_name], seed=s, **(env_kw or {})) for s in seeds]
 
     def step(self, actions):

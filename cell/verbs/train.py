@@ -59,9 +59,14 @@ def add_args(p):
     p.add_argument("--strict-targets", action="store_true",
                    help="clearance/motion: a target overlapping a neighbour is a no-op, as in the reference "
                         "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
-    p.add_argument("--refusal-penalty", type=float, default=0.0, metavar="R",
+    p.add_argument("--refusal-penalty", type=float, default=None, metavar="R",
                    help="subtracted from the reward of a step whose placement the low level refused (a "
-                        "departure from the paper, default 0; the success reward is 0.1 per step)")
+                        "departure from the paper, default 0; the success reward is 0.1 per step; on "
+                        "--resume, overrides the run's)")
+    p.add_argument("--reach-penalty", type=float, default=None, metavar="R",
+                   help="subtracted from the reward of a step whose target is out of reach, the block "
+                        "going back to its slot (a departure from the paper, default 0; on --resume, "
+                        "overrides the run's)")
     p.add_argument("--release-force", type=float, default=None,
                    help="sigma of the random release force, N (default 10 with motion, else 0)")
     p.add_argument("--from-recordings", metavar="DIR", help="learn from the cell's recordings: their tasks "
@@ -104,7 +109,8 @@ def _config_from_args(args):
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
     return TrainConfig(low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
-                       refusal_penalty=args.refusal_penalty, hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
+                       refusal_penalty=args.refusal_penalty or 0.0, reach_penalty=args.reach_penalty or 0.0,
+                       hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
@@ -120,8 +126,10 @@ def _check_demos(args):
         raise UsageError(f"--demo-bc: a weight >= 0, got {args.demo_bc}")
     if args.demo_tasks is not None and args.demo_tasks < 1:
         raise UsageError(f"--demo-tasks: a positive count, got {args.demo_tasks}")
-    if not (math.isfinite(args.refusal_penalty) and args.refusal_penalty >= 0):
-        raise UsageError(f"--refusal-penalty: a reward >= 0, got {args.refusal_penalty}")
+    for flag in ("refusal_penalty", "reach_penalty"):
+        v = getattr(args, flag)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise UsageError(f"--{flag.replace('_', '-')}: a reward >= 0, got {v}")
 
 
 def _check_runtime(args):
@@ -178,6 +186,10 @@ def run(args) -> int:
             cfg.demo_bc_coef = args.demo_bc
         if args.demo_tasks is not None:
             cfg.demo_tasks = args.demo_tasks
+        if args.refusal_penalty is not None:
+            cfg.refusal_penalty = args.refusal_penalty
+        if args.reach_penalty is not None:
+            cfg.reach_penalty = args.reach_penalty
         run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
     else:
         cfg = _config_from_args(args)
@@ -204,6 +216,8 @@ def run(args) -> int:
     chunk = dict(start_steps=trainer.env_steps, start=time.strftime("%Y-%m-%dT%H:%M:%S"))
     if cfg.demo_rate or cfg.demo_bc_coef:
         chunk.update(demo_rate=cfg.demo_rate, demo_bc_coef=cfg.demo_bc_coef)
+    if cfg.refusal_penalty or cfg.reach_penalty:
+        chunk.update(refusal_penalty=cfg.refusal_penalty, reach_penalty=cfg.reach_penalty)
     card_chunks = []
     if export and (export / "policy.json").exists():
         try:

@@ -213,6 +213,13 @@ def test_reward_on_success_steps(make_env, profile):
     _, reward, _, info = env.step((3, 0, MID, MID))                # pull it out of reach
     assert info["out_of_reach"] and info["success"] is False and reward == 0.0
     assert info["skyline"].shape == (38,)
+    env.reach_penalty = 0.02                  # `cell train --reach-penalty`: only that step pays
+    _, reward, _, info = env.step(action_at(2, 0.60, 0.227, 0.0))
+    assert info["success"] is True and reward == pytest.approx(0.1)
+    _, reward, _, info = env.step((3, 0, MID, MID))
+    assert info["out_of_reach"] and reward == pytest.approx(-0.02)
+    _, reward, _, info = env.step((3, 0, MID, MID))                # out of reach from its slot too
+    assert info["out_of_reach"] and reward == pytest.approx(-0.02)
 
 
 def test_thirtieth_step_is_truncated(make_env):

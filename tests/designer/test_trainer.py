@@ -171,9 +171,15 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     assert second["threads"] == 1
     assert {k: v for k, v in second.items() if k not in ("threads", "total_steps")} == \
         {k: v for k, v in first.items() if k not in ("threads", "total_steps")}
+    # the reward's departures from the paper may change on resume, and the config says so
+    assert main(["train", "--resume", str(run), "--reach-penalty", "0.02", "--steps", "270", "--quiet"]) == 0
+    third = json.loads((run / "config.json").read_text())
+    assert third["reach_penalty"] == 0.02 and third["refusal_penalty"] == 0.0
     capsys.readouterr()
     assert main(["train", "--resume", str(run), "--threads", "-1", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "x"), "--device", "tpu", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "y"), "--pmr-recompute-every", "-5", "--quiet"]) == 2
+    assert main(["train", "--resume", str(run), "--reach-penalty", "-0.1", "--quiet"]) == 2
+    assert main(["train", "--run", str(tmp_path / "z"), "--refusal-penalty", "nan", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all(line.startswith("cell: error: --") for line in err)
+    assert len(err) == 5 and all(line.startswith("cell: error: --") for line in err)
