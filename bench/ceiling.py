@@ -1,0 +1,100 @@
+"""How much of the headline the policy's action space leaves: success by gap width.
+
+The same headline tasks (7 blocks, gaps 0.55-0.75 m) for four designers:
+  - scripted, continuous: the scripted geometric designer's own poses, teleported (as
+    `cell bench search` runs it: success at the first step a bridge stands, no release push);
+  - scripted, bins: its plan snapped to the policy's 64 action bins, carried out by a
+    DesignEnv with the policy's protocol (30 steps, 10 N release force, success at the end);
+  - scripted, bins + clearance: the same under the clearance low level (a target that sinks
+    into a neighbour is repaired or refused, what the motion generator does);
+  - the policy, argmax, under the clearance low level (`cell eval --low-level clearance`).
+The scripted designer on the bins is a yardstick for what a designer limited to the bins can
+reach here, not a bound: a learned one may find layouts the script does not.
+
+    .venv/bin/python bench/ceiling.py [--policy policies/bridge-xarm7] [--tasks 128] [--seed 99] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+
+from cell.designer import scripted  # noqa: E402
+from cell.designer.baselines import Scripted  # noqa: E402
+from cell.designer.env import HORIZON, DesignEnv, encode  # noqa: E402
+from cell.designer.policy_file import load_policy  # noqa: E402
+from cell.designer.search import NOOP, as_state  # noqa: E402
+from cell.tasks import HEADLINE, TaskConfig, sample_task  # noqa: E402
+
+BANDS = ((0.55, 0.60), (0.60, 0.65), (0.65, 0.70), (0.70, 0.76))
+
+
+def episode(env, scene, next_action) -> bool:
+    """Run one 30-step episode from `scene`; next_action(t, obs) -> bins."""
+    obs = env.reset(scene=scene)
+    info = {"success": False}
+    for t in range(HORIZON):
+        obs, _, _, info = env.step(next_action(t, obs))
+    return bool(info["success"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", default="policies/bridge-xarm7")
+    ap.add_argument("--tasks", type=int, default=128)
+    ap.add_argument("--seed", type=int, default=99)
+    ap.add_argument("--json", action="store_true", help="last line: one JSON object")
+    a = ap.parse_args(argv)
+    if a.tasks < 1:
+        print("ceiling: --tasks must be >= 1", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    model, _ = load_policy(a.policy)
+    rng = np.random.default_rng(a.seed)
+    scenes = [sample_task(rng, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]), n=7)
+              for _ in range(a.tasks)]
+    gaps = np.array([s.faces[1] - s.faces[0] for s in scenes])
+    rows = {}
+    with Scripted(quantize=False) as d:
+        rows["scripted, continuous"] = [d.design(as_state(s)).success for s in scenes]
+    for low in ("teleport", "clearance"):
+        env = DesignEnv(seed=a.seed, low_level=low, release_sigma=10.0)
+        out = []
+        for s in scenes:
+            # the joint gap a gripper needs between decks only where something checks clearance
+            plan = [encode(p.index, p.y, p.z, p.theta)
+                    for p in scripted.plan(s, joint_gap=None if low == "clearance" else 0.0)]
+            out.append(episode(env, s, lambda t, obs: plan[t] if t < len(plan) else NOOP))
+        rows["scripted, bins" + (" + clearance" if low == "clearance" else "")] = out
+        if low == "clearance":
+            def argmax(t, obs):
+                with torch.no_grad():
+                    act, _, _ = model.act(torch.as_tensor(obs[None]), deterministic=True)
+                return tuple(int(x) for x in act[0])
+            rows[f"policy {Path(a.policy).name}, clearance"] = [episode(env, s, argmax) for s in scenes]
+        env.world.close()
+    table = {}
+    head = f"{'designer':36s} {'all':>6s}" + "".join(f" {lo:.2f}-{hi:.2f}" for lo, hi in BANDS)
+    print(head)
+    counts = [int(((gaps >= lo) & (gaps < hi)).sum()) for lo, hi in BANDS]
+    print(f"{'tasks':36s} {a.tasks:6d}" + "".join(f" {c:9d}" for c in counts))
+    for name, ok in rows.items():
+        ok = np.array(ok, bool)
+        bands = [float(ok[(gaps >= lo) & (gaps < hi)].mean()) if c else None for (lo, hi), c in zip(BANDS, counts)]
+        table[name] = dict(success=float(ok.mean()), by_gap=bands)
+        print(f"{name:36s} {ok.mean():6.2f}" + "".join(f" {b:9.2f}" if b is not None else f" {'-':>9s}" for b in bands))
+    if a.json:
+        print(json.dumps(dict(tasks=a.tasks, seed=a.seed, policy=a.policy, bands=BANDS, tasks_per_band=counts,
+                              designers=table)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
