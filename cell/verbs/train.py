@@ -170,6 +170,8 @@ def run(args) -> int:
         saved = torch.load(ck / "trainer.pt", weights_only=False, map_location="cpu")
         cfg = TrainConfig(**{f.name: saved["cfg"][f.name] for f in fields(TrainConfig) if f.name in saved["cfg"]})
         cfg.n_choices = tuple(cfg.n_choices)
+        if "repair" not in saved["cfg"]:   # a run from before target repair goes on without it
+            cfg.repair = False
         if args.steps != 2e7:
             cfg.total_steps = int(args.steps)
         _check_runtime(args)

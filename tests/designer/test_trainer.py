@@ -174,7 +174,14 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     # the reward's departures from the paper may change on resume, and the config says so
     assert main(["train", "--resume", str(run), "--reach-penalty", "0.02", "--steps", "270", "--quiet"]) == 0
     third = json.loads((run / "config.json").read_text())
-    assert third["reach_penalty"] == 0.02 and third["refusal_penalty"] == 0.0
+    assert third["reach_penalty"] == 0.02 and third["refusal_penalty"] == 0.0 and third["repair"] is True
+    # a checkpoint written before target repair existed resumes as it trained: without it
+    ck = run / "checkpoint" / "trainer.pt"
+    saved = torch.load(ck, weights_only=False)
+    del saved["cfg"]["repair"]
+    torch.save(saved, ck)
+    assert main(["train", "--resume", str(run), "--steps", "300", "--quiet"]) == 0
+    assert json.loads((run / "config.json").read_text())["repair"] is False
     capsys.readouterr()
     assert main(["train", "--resume", str(run), "--threads", "-1", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "x"), "--device", "tpu", "--quiet"]) == 2
