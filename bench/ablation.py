@@ -90,7 +90,7 @@ def final_eval(tag, blocks, seeds, episodes):
                     for n in blocks:
                         r = run_episodes(model, venv, TaskConfig(n_choices=(n,), gap_range=hard_range(n)),
                                          episodes, seed=n)
-                        got["per_n"][str(n)] = sum(ok for _, ok in r["outcomes"])
+                        got["per_n"][str(n)] = sum(o[1] for o in r["outcomes"])
                     cache.write_text(json.dumps(got))
                 out[(v, s)] = got
     return out

@@ -14,6 +14,7 @@ from ..tasks import TaskConfig
 from .env import HORIZON
 
 EVAL_SEED_BASE = 10 ** 6
+GAP_BAND = 0.05           # metres: the report's success by gap width
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple:
@@ -37,6 +38,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
     results, finals = [], []
     while len(results) < episodes:
         obs, states, ns, _ = venv.reset()
+        gaps = [gap_of_state(st) for st in states]
         succ = np.zeros(len(ns), bool)
         for _ in range(HORIZON):
             with torch.no_grad():
@@ -45,7 +47,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
             succ = np.array([i["success"] for i in infos])
         for e in range(len(ns)):
             if len(results) < episodes:
-                results.append((int(ns[e]), bool(succ[e])))
+                results.append((int(ns[e]), bool(succ[e]), gaps[e]))
                 if keep_final:
                     finals.append(states[e])
     out = summarise(results, finals if keep_final else None)
@@ -53,15 +55,30 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
     return out
 
 
+def gap_of_state(state) -> float:
+    """The gap between the cliff faces of a World state vector, metres."""
+    from ..sim_twin.world import scene_from_state
+    lo, hi = scene_from_state(np.asarray(state, np.float64))[0].faces
+    return round(float(hi - lo), 4)
+
+
 def summarise(results, finals=None) -> dict:
-    k = sum(s for _, s in results)
+    """results: (N, success) or (N, success, gap) per episode. With gaps, `by_gap` groups
+    them in GAP_BAND bands: where a policy's failures lie (the widest gaps, mostly)."""
+    k = sum(r[1] for r in results)
     n = len(results)
     per_n = {}
-    for nb in sorted({x for x, _ in results}):
-        sub = [s for x, s in results if x == nb]
+    for nb in sorted({r[0] for r in results}):
+        sub = [r[1] for r in results if r[0] == nb]
         per_n[str(nb)] = dict(success_rate=sum(sub) / len(sub), episodes=len(sub),
                               ci95=list(wilson(sum(sub), len(sub))))
     out = dict(success_rate=k / max(n, 1), ci95=list(wilson(k, n)), episodes=n, per_n=per_n)
+    if results and all(len(r) > 2 for r in results):
+        bands = {}
+        for r in results:
+            lo = math.floor(r[2] / GAP_BAND + 1e-9) * GAP_BAND
+            bands.setdefault(f"{lo:.2f}-{lo + GAP_BAND:.2f}", []).append(r[1])
+        out["by_gap"] = {b: dict(success_rate=sum(v) / len(v), episodes=len(v)) for b, v in sorted(bands.items())}
     if finals is not None:
         out["final_states"] = finals
     return out

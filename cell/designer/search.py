@@ -609,12 +609,12 @@ def evaluate_search(model, cfg, episodes: int, seed: int = 0, k: int = 16, beam:
                     feasible=None) -> dict:
     """Success of the search over `episodes` evaluation tasks (a bridge standing after some
     step <= horizon), in the format of evaluate.summarise plus design times."""
-    from .evaluate import summarise
+    from .evaluate import gap_of_state, summarise
     results, times, finals = [], [], []
     with Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed, feasible=feasible) as srch:
         for i in range(episodes):
             r = srch.design(eval_task_state(i, seed, cfg))
-            results.append((int(r.final_state[0]), bool(r.success)))
+            results.append((int(r.final_state[0]), bool(r.success), gap_of_state(r.final_state)))
             times.append(r.design_s)
             finals.append(r.final_state)
     out = summarise(results, finals if keep_final else None)

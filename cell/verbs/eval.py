@@ -98,6 +98,8 @@ def run(args) -> int:
         print(f"success {out['success_rate']:.3f} (95 % CI {lo:.3f}-{hi:.3f}) over {out['episodes']} episodes")
         for n, r in out["per_n"].items():
             print(f"  N={n}: {r['success_rate']:.3f} over {r['episodes']}")
+        for band, r in out.get("by_gap", {}).items():
+            print(f"  gap {band} m: {r['success_rate']:.3f} over {r['episodes']}")
         print(f"report: {report}")
     else:
         print(json.dumps(out))

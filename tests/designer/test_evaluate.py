@@ -32,3 +32,17 @@ def test_sampled_evaluation_is_seeded_and_differs_from_argmax():
     first, again, argmax = seen[:n], seen[n:2 * n], seen[2 * n:]
     assert all(torch.equal(a, b) for a, b in zip(first, again))          # same seed, same actions
     assert not all(torch.equal(a, b) for a, b in zip(first, argmax))     # sampling is not the argmax
+
+
+def test_the_report_groups_success_by_gap_width():
+    from cell.designer.evaluate import summarise
+    out = summarise([(7, True, 0.56), (7, False, 0.72), (7, True, 0.74), (7, False, 0.60)])
+    assert out["by_gap"] == {"0.55-0.60": dict(success_rate=1.0, episodes=1),
+                             "0.60-0.65": dict(success_rate=0.0, episodes=1),
+                             "0.70-0.75": dict(success_rate=0.5, episodes=2)}
+    assert "by_gap" not in summarise([(7, True), (5, False)])       # (N, success) pairs still sum up
+    model, _ = load_policy(DEFAULT_POLICY)
+    with VecEnv(2, 1, low_level="teleport") as venv:
+        r = run_episodes(model, venv, TaskConfig(n_choices=(7,), gap_range=(0.70, 0.72)), 2, seed=1)
+    assert all(0.70 <= gap <= 0.72 for _, _, gap in r["outcomes"])   # the task's own gap
+    assert sum(b["episodes"] for b in r["by_gap"].values()) == 2
