@@ -39,9 +39,10 @@ class DemoPool:
     summary: dict
 
 
-def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "teleport", repair: bool = True) -> DemoPool:
-    """Tasks are drawn from the hard gap range of each N in turn and built by the quantized
-    scripted designer; standing builds are kept."""
+def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "teleport", repair: bool = True,
+              gap_range: tuple | None = None) -> DemoPool:
+    """Tasks are drawn from the hard gap range of each N in turn (or from `gap_range`, the
+    trainer's, when set) and built by the quantized scripted designer; standing builds are kept."""
     from .baselines import Scripted
     from .env import ClearanceCheck
     rng = np.random.default_rng([seed, 11])
@@ -50,7 +51,7 @@ def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "telepor
     with Scripted(quantize=True, feasible=check) as designer:
         for i in range(int(n_tasks)):
             n = ns[i % len(ns)]
-            scene = sample_task(rng, TaskConfig(n_choices=(n,), hard_ratio={n: 1.0}), n=n)
+            scene = sample_task(rng, TaskConfig(n_choices=(n,), hard_ratio={n: 1.0}, gap_range=gap_range), n=n)
             r = designer.design(as_state(scene))
             if not r.success or len(r.states) < 2:
                 continue
@@ -62,6 +63,7 @@ def demo_pool(n_tasks: int, seed: int = 0, ns=DEMO_NS, low_level: str = "telepor
     if check is not None:
         check.close()
     summary = dict(tasks=int(n_tasks), built=built, states=len(states), pairs=len(actions),
-                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns), low_level=low_level, repair=repair)
+                   mean_steps=float(np.mean(steps)) if steps else 0.0, ns=list(ns), low_level=low_level, repair=repair,
+                   gap_range=list(gap_range) if gap_range else None)
     return DemoPool(states, np.asarray(obs, np.float32).reshape(len(obs), *(obs[0].shape if obs else (0, 0))),
                     np.asarray(actions, np.int64).reshape(-1, 4), summary)

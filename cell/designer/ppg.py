@@ -63,6 +63,8 @@ class TrainConfig:
     n_choices: tuple = (3, 5, 7)
     curriculum: bool = True
     hard_only: bool = False              # every task from the hard gap range of its N (ablations)
+    gap_range: tuple | None = None       # every training task's gap from this range (m), whatever N;
+                                         # None: by N (the paper's); in-run evaluation stays the headline
     profile: str = "fast"
     low_level: str = "teleport"          # teleport | motion | mixed (motion with p = success rate) | clearance
     release_sigma: float = 0.0           # N; the reference fine-tunes with 10
@@ -122,7 +124,8 @@ class Trainer:
         self.demo = None
         if cfg.demo_rate > 0 or cfg.demo_bc_coef > 0:
             from .demos import demo_pool
-            self.demo = demo_pool(cfg.demo_tasks, cfg.seed, low_level=cfg.low_level, repair=cfg.repair)
+            self.demo = demo_pool(cfg.demo_tasks, cfg.seed, low_level=cfg.low_level, repair=cfg.repair,
+                                  gap_range=tuple(cfg.gap_range) if cfg.gap_range else None)
             self.demo_summary = self.demo.summary
             self.demos = self.demo.states if cfg.demo_rate > 0 else []
             self.demo_obs = torch.as_tensor(self.demo.obs, device=self.device)
@@ -152,8 +155,9 @@ class Trainer:
 
     def _task_cfg(self) -> TaskConfig:
         scenes = tuple(self.recorded_tasks) if self.recorded else ()
+        gaps = tuple(self.cfg.gap_range) if self.cfg.gap_range else None
         return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio),
-                          scenes=scenes, mix=self.cfg.mix if scenes else 0.0)
+                          gap_range=gaps, scenes=scenes, mix=self.cfg.mix if scenes else 0.0)
 
     def _load_recordings(self, folder):
         """Recorded initial scenes become tasks; scenes right before a failure seed the PMR

@@ -80,6 +80,11 @@ def add_args(p):
                         "paper, default 0; on --resume, overrides the run's)")
     p.add_argument("--demo-tasks", type=int, default=None, metavar="N",
                    help="scripted builds in the demonstration pool (default 600)")
+    p.add_argument("--gap-min", type=float, default=None, metavar="M",
+                   help="with --gap-max: every training task's gap (cliff face to face, metres) from this "
+                        "range, whatever N; the demonstrations' too (default: by N, the paper's; the in-run "
+                        "evaluation stays the headline; on --resume, overrides the run's)")
+    p.add_argument("--gap-max", type=float, default=None, metavar="M")
     p.add_argument("--max-minutes", type=float, default=0, help="stop after this wall time (0: no limit)")
     p.add_argument("--quiet", action="store_true")
 
@@ -110,6 +115,7 @@ def _config_from_args(args):
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
     return TrainConfig(low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
                        refusal_penalty=args.refusal_penalty or 0.0, reach_penalty=args.reach_penalty or 0.0,
+                       gap_range=(args.gap_min, args.gap_max) if args.gap_min is not None else None,
                        hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
                        steps_per_iter=args.steps_per_iter, minibatch=args.minibatch, pmr=args.pmr,
                        pmr_recompute_every=args.pmr_recompute_every, aux_coef=0.0 if args.no_aux else 0.1, n_choices=choices, seed=args.seed,
@@ -126,6 +132,11 @@ def _check_demos(args):
         raise UsageError(f"--demo-bc: a weight >= 0, got {args.demo_bc}")
     if args.demo_tasks is not None and args.demo_tasks < 1:
         raise UsageError(f"--demo-tasks: a positive count, got {args.demo_tasks}")
+    if (args.gap_min is None) != (args.gap_max is None):
+        raise UsageError("--gap-min/--gap-max: give both or neither")
+    if args.gap_min is not None and not (math.isfinite(args.gap_min) and math.isfinite(args.gap_max)
+                                         and 0 < args.gap_min <= args.gap_max):
+        raise UsageError(f"--gap-min/--gap-max: need 0 < min <= max (metres), got {args.gap_min}, {args.gap_max}")
     for flag in ("refusal_penalty", "reach_penalty"):
         v = getattr(args, flag)
         if v is not None and not (math.isfinite(v) and v >= 0):
@@ -192,6 +203,8 @@ def run(args) -> int:
             cfg.refusal_penalty = args.refusal_penalty
         if args.reach_penalty is not None:
             cfg.reach_penalty = args.reach_penalty
+        if args.gap_min is not None:
+            cfg.gap_range = (args.gap_min, args.gap_max)
         run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
     else:
         cfg = _config_from_args(args)
@@ -220,6 +233,8 @@ def run(args) -> int:
         chunk.update(demo_rate=cfg.demo_rate, demo_bc_coef=cfg.demo_bc_coef)
     if cfg.refusal_penalty or cfg.reach_penalty:
         chunk.update(refusal_penalty=cfg.refusal_penalty, reach_penalty=cfg.reach_penalty)
+    if cfg.gap_range:
+        chunk.update(gap_range=list(cfg.gap_range))
     card_chunks = []
     if export and (export / "policy.json").exists():
         try:

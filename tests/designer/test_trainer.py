@@ -182,11 +182,23 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     torch.save(saved, ck)
     assert main(["train", "--resume", str(run), "--steps", "300", "--quiet"]) == 0
     assert json.loads((run / "config.json").read_text())["repair"] is False
+    # the training tasks' gap range may narrow on resume (the in-run evaluation stays the headline)
+    assert main(["train", "--resume", str(run), "--gap-min", "0.70", "--gap-max", "0.75", "--steps", "300",
+                 "--quiet"]) == 0
+    cfg = TrainConfig(**json.loads((run / "config.json").read_text()))
+    assert list(cfg.gap_range) == [0.70, 0.75]
+    from cell.tasks import sample_task
+    rng = np.random.default_rng(0)
+    task_cfg = Trainer(cfg, tmp_path / "g")._task_cfg()
+    gaps = [(lambda f: f[1] - f[0])(sample_task(rng, task_cfg).faces) for _ in range(20)]
+    assert all(0.70 - 1e-9 <= g <= 0.75 + 1e-9 for g in gaps)
     capsys.readouterr()
     assert main(["train", "--resume", str(run), "--threads", "-1", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "x"), "--device", "tpu", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "y"), "--pmr-recompute-every", "-5", "--quiet"]) == 2
     assert main(["train", "--resume", str(run), "--reach-penalty", "-0.1", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "z"), "--refusal-penalty", "nan", "--quiet"]) == 2
+    assert main(["train", "--run", str(tmp_path / "w"), "--gap-min", "0.7", "--quiet"]) == 2
+    assert main(["train", "--resume", str(run), "--gap-min", "0.8", "--gap-max", "0.7", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 5 and all(line.startswith("cell: error: --") for line in err)
+    assert len(err) == 7 and all(line.startswith("cell: error: --") for line in err)
