@@ -29,11 +29,10 @@ import torch  # noqa: E402
 from cell.designer import scripted  # noqa: E402
 from cell.designer.baselines import Scripted  # noqa: E402
 from cell.designer.env import HORIZON, DesignEnv, encode  # noqa: E402
+from cell.designer.evaluate import summarise  # noqa: E402
 from cell.designer.policy_file import load_policy  # noqa: E402
 from cell.designer.search import NOOP, as_state  # noqa: E402
 from cell.tasks import HEADLINE, TaskConfig, sample_task  # noqa: E402
-
-BANDS = ((0.55, 0.60), (0.60, 0.65), (0.65, 0.70), (0.70, 0.76))
 
 
 def episode(env, scene, next_action) -> bool:
@@ -60,7 +59,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(a.seed)
     scenes = [sample_task(rng, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]), n=7)
               for _ in range(a.tasks)]
-    gaps = np.array([s.faces[1] - s.faces[0] for s in scenes])
+    gaps = [s.faces[1] - s.faces[0] for s in scenes]
     rows = {}
     with Scripted(quantize=False) as d:
         rows["scripted, continuous"] = [d.design(as_state(s)).success for s in scenes]
@@ -80,19 +79,17 @@ def main(argv=None) -> int:
                 return tuple(int(x) for x in act[0])
             rows[f"policy {Path(a.policy).name}, clearance"] = [episode(env, s, argmax) for s in scenes]
         env.world.close()
-    table = {}
-    head = f"{'designer':36s} {'all':>6s}" + "".join(f" {lo:.2f}-{hi:.2f}" for lo, hi in BANDS)
-    print(head)
-    counts = [int(((gaps >= lo) & (gaps < hi)).sum()) for lo, hi in BANDS]
-    print(f"{'tasks':36s} {a.tasks:6d}" + "".join(f" {c:9d}" for c in counts))
-    for name, ok in rows.items():
-        ok = np.array(ok, bool)
-        bands = [float(ok[(gaps >= lo) & (gaps < hi)].mean()) if c else None for (lo, hi), c in zip(BANDS, counts)]
-        table[name] = dict(success=float(ok.mean()), by_gap=bands)
-        print(f"{name:36s} {ok.mean():6.2f}" + "".join(f" {b:9.2f}" if b is not None else f" {'-':>9s}" for b in bands))
+    # success per 5 cm of gap, as `cell eval` reports it (evaluate.summarise)
+    table = {name: summarise([(7, bool(k), g) for k, g in zip(ok, gaps)]) for name, ok in rows.items()}
+    first = next(iter(table.values()))["by_gap"]        # the same tasks, so the same bands, in each
+    bands = list(first)
+    print(f"{'designer':36s} {'all':>6s}" + "".join(f" {b:>9s}" for b in bands))
+    print(f"{'tasks':36s} {a.tasks:6d}" + "".join(f" {first[b]['episodes']:9d}" for b in bands))
+    for name, r in table.items():
+        print(f"{name:36s} {r['success_rate']:6.2f}" + "".join(f" {r['by_gap'][b]['success_rate']:9.2f}" for b in bands))
     if a.json:
-        print(json.dumps(dict(tasks=a.tasks, seed=a.seed, policy=a.policy, bands=BANDS, tasks_per_band=counts,
-                              designers=table)))
+        print(json.dumps(dict(tasks=a.tasks, seed=a.seed, policy=a.policy,
+                              designers={k: dict(success=r["success_rate"], by_gap=r["by_gap"]) for k, r in table.items()})))
     return 0
 
 

@@ -157,6 +157,11 @@ def _check_runtime(args):
         raise UsageError(f"--device: cpu or cuda, got {args.device}")
 
 
+# options that may change on --resume what a run learns from there on: (argument, TrainConfig field)
+RESUME_OVERRIDES = (("demo_resets", "demo_rate"), ("demo_bc", "demo_bc_coef"), ("demo_tasks", "demo_tasks"),
+                    ("refusal_penalty", "refusal_penalty"), ("reach_penalty", "reach_penalty"))
+
+
 def _resolve_resume(name) -> Path:
     p = Path(name)
     for cand in (p, RUNS / name / "checkpoint", p / "checkpoint", p / "resume"):
@@ -193,16 +198,9 @@ def run(args) -> int:
         if args.workers is not None:
             cfg.n_workers = args.workers
         _check_demos(args)
-        if args.demo_resets is not None:   # changes what the run learns from here on: the card says so
-            cfg.demo_rate = args.demo_resets
-        if args.demo_bc is not None:
-            cfg.demo_bc_coef = args.demo_bc
-        if args.demo_tasks is not None:
-            cfg.demo_tasks = args.demo_tasks
-        if args.refusal_penalty is not None:
-            cfg.refusal_penalty = args.refusal_penalty
-        if args.reach_penalty is not None:
-            cfg.reach_penalty = args.reach_penalty
+        for flag, name in RESUME_OVERRIDES:   # changes what the run learns from here on: the card says so
+            if getattr(args, flag) is not None:
+                setattr(cfg, name, getattr(args, flag))
         if args.gap_min is not None:
             cfg.gap_range = (args.gap_min, args.gap_max)
         run_dir = ck.parent if ck.name == "checkpoint" else RUNS / (args.run or ck.parent.name)
