@@ -3,9 +3,10 @@
 The same headline tasks (7 blocks, gaps 0.55-0.75 m) for four designers:
   - scripted, continuous: the scripted geometric designer's own poses, teleported (as
     `cell bench search` runs it: success at the first step a bridge stands, no release push);
-  - scripted, bins: its plan snapped to the policy's 64 action bins, carried out by a
-    DesignEnv with the policy's protocol (30 steps, 10 N release force, success at the end);
-  - scripted, bins + clearance: the same under the clearance low level (a target that sinks
+  - scripted, N bins: its plan snapped to the action grid (the paper's 64 bins, 19 mm in y, and
+    this code's 127, 9.4 mm), carried out by a DesignEnv with the policy's protocol (30 steps,
+    10 N release force, success at the end);
+  - scripted, N bins + clearance: the same under the clearance low level (a target that sinks
     into a neighbour is repaired or refused, what the motion generator does);
   - the policy, argmax, under the clearance low level (`cell eval --low-level clearance`).
 The scripted designer on the bins is a yardstick for what a designer limited to the bins can
@@ -28,7 +29,8 @@ import torch  # noqa: E402
 
 from cell.designer import scripted  # noqa: E402
 from cell.designer.baselines import Scripted  # noqa: E402
-from cell.designer.env import HORIZON, DesignEnv, encode  # noqa: E402
+from cell.designer.env import (HORIZON, N_BINS, THETA_SCALE, Y_CENTRE, Y_SCALE, Z_CENTRE,  # noqa: E402
+                               Z_SCALE, DesignEnv)
 from cell.designer.evaluate import summarise  # noqa: E402
 from cell.designer.policy_file import load_policy  # noqa: E402
 from cell.designer.search import NOOP, as_state  # noqa: E402
@@ -42,6 +44,14 @@ def episode(env, scene, next_action) -> bool:
     for t in range(HORIZON):
         obs, _, _, info = env.step(next_action(t, obs))
     return bool(info["success"])
+
+
+def on_grid(p, bins: int) -> tuple:
+    """A scripted placement as an action on the nearest point of a grid of `bins` that nests in
+    this code's (the paper's 64 bins are our even bins), snapped from the continuous pose."""
+    f = (N_BINS - 1) // (bins - 1)
+    units = ((p.y - Y_CENTRE) / Y_SCALE, (p.z - Z_CENTRE) / Z_SCALE, p.theta / THETA_SCALE)
+    return (p.index + 1, *(f * int(np.clip(round((u + 1) / 2 * (bins - 1)), 0, bins - 1)) for u in units))
 
 
 def main(argv=None) -> int:
@@ -65,13 +75,14 @@ def main(argv=None) -> int:
         rows["scripted, continuous"] = [d.design(as_state(s)).success for s in scenes]
     for low in ("teleport", "clearance"):
         env = DesignEnv(seed=a.seed, low_level=low, release_sigma=10.0)
-        out = []
-        for s in scenes:
-            # the joint gap a gripper needs between decks only where something checks clearance
-            plan = [encode(p.index, p.y, p.z, p.theta)
-                    for p in scripted.plan(s, joint_gap=None if low == "clearance" else 0.0)]
-            out.append(episode(env, s, lambda t, obs: plan[t] if t < len(plan) else NOOP))
-        rows["scripted, bins" + (" + clearance" if low == "clearance" else "")] = out
+        for bins in (64, N_BINS):
+            out = []
+            for s in scenes:
+                # the joint gap a gripper needs between decks only where something checks clearance
+                plan = [on_grid(p, bins)
+                        for p in scripted.plan(s, joint_gap=None if low == "clearance" else 0.0)]
+                out.append(episode(env, s, lambda t, obs: plan[t] if t < len(plan) else NOOP))
+            rows[f"scripted, {bins} bins" + (" + clearance" if low == "clearance" else "")] = out
         if low == "clearance":
             def argmax(t, obs):
                 with torch.no_grad():

@@ -39,7 +39,7 @@ def resting_action(env: DesignEnv, rng: np.random.Generator) -> tuple:
     y = 0.5 * (lo + hi) + rng.normal(0.0, 0.03)
     jy = unit_to_bin((y - Y_CENTRE) / Y_SCALE)
     jz = int(np.clip(z_bin(REST_HEIGHTS[rng.integers(3)]) + rng.integers(-1, 2), 0, N_BINS - 1))
-    jt = int(np.clip(31 + rng.integers(-1, 3), 0, N_BINS - 1))      # theta ~ 0: along y
+    jt = (N_BINS - 1) // 2 + 2 * int(rng.integers(-2, 2)) + 1      # theta ~ 0 (+-1.4, +-4.3 deg): along y
     return int(rng.integers(1, env.n + 1)), jy, jz, jt
 
 

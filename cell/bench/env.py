@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ..designer.env import bin_to_unit, decode
+from ..designer.env import N_BINS, bin_to_unit, decode
 from ..designer.observation import in_reach, y_span
 from ..scene import BLOCK_HALF_W, CLIFF_X
 from ..sim_twin.world import FAST, REFERENCE, World, HOME_JOINTS
@@ -64,7 +64,7 @@ def _make_set(n: int, seed: int):
         if kind == "resting":
             i, pos, quat = _resting(world, rng, faces, deck=rng.random() < 0.5)
         else:
-            pl = decode((int(rng.integers(1, len(world.blocks) + 1)), *rng.integers(0, 64, 3)))
+            pl = decode((int(rng.integers(1, len(world.blocks) + 1)), *rng.integers(0, N_BINS, 3)))
             i, pos, quat = pl.index, pl.pos, pl.quat
         cases.append((state, i, pos, quat, kind))
     world.close()
@@ -75,12 +75,13 @@ def _resting(world, rng, faces, deck=False):
     """A pose on the designer's y/theta grid with z exactly on the surface beneath (+0-2 mm);
     a deck is the longest block lying across the valley centre."""
     i = int(np.argmax(world.lengths)) if deck else int(rng.integers(len(world.blocks)))
-    jt = int(rng.choice([31, 32])) if deck else int(rng.choice([0, 31, 32, 63]))  # lying (+-1.4 deg) or standing
+    mid = (N_BINS - 1) // 2               # theta = 0; the bins either side are +-1.4 deg
+    jt = int(rng.choice([mid - 1, mid + 1])) if deck else int(rng.choice([0, mid - 1, mid + 1, N_BINS - 1]))  # lying or standing
     theta = math.pi / 2 * bin_to_unit(jt)
     quat = (math.sin(theta / 2), 0.0, 0.0, math.cos(theta / 2))
     length = world.lengths[i]
     for _ in range(50):
-        y = 0.6 + 0.6 * bin_to_unit(int(rng.integers(64)))
+        y = 0.6 + 0.6 * bin_to_unit(int(rng.integers(N_BINS)))
         if deck:
             y = 0.5 * (faces[0] + faces[1]) + float(rng.uniform(-0.03, 0.03))
         if in_reach((CLIFF_X, y, 0.2), quat, length, faces):
@@ -132,7 +133,7 @@ def runner_steps_per_s(steps: int, seed: int) -> float:
         _, _, ns, _ = venv.reset()
         count, t0 = 0, time.perf_counter()
         while count < steps:
-            acts = [(int(rng.integers(1, n + 1)), *rng.integers(0, 64, 3)) for n in ns]
+            acts = [(int(rng.integers(1, n + 1)), *rng.integers(0, N_BINS, 3)) for n in ns]
             _, _, trunc, _, _ = venv.step(acts)
             count += n_envs
             if trunc[0]:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..designer.env import decode
+from ..designer.env import N_BINS, decode
 from ..designer.observation import BOX_SYMMETRIES, quat_mul
 from ..scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, L
 from ..sim_twin.world import REFERENCE, World
@@ -107,7 +107,7 @@ def make_instructions(n: int, seed: int = 0) -> list:
             i = next(k for k in order if k != base)
             target = ((CLIFF_X, pos[1], top + BLOCK_HALF_W), _quat_x(0.0))
         else:
-            pl = decode((int(rng.integers(1, len(scene.blocks) + 1)), *rng.integers(0, 64, 3)))
+            pl = decode((int(rng.integers(1, len(scene.blocks) + 1)), *rng.integers(0, N_BINS, 3)))
             i, target = pl.index, (pl.pos, pl.quat)
         out.append((scene, (int(i), tuple(target[0]), tuple(target[1])), kind))
     world.close()

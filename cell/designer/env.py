@@ -1,7 +1,7 @@
 """The paper's design MDP (FACTS §1.5-1.8) over the twin, with the teleport low level.
 
 Action: (id_class, jy, jz, jt), integers. id_class 0 is the no-op, k >= 1 moves the block
-in token slot k-1; jy, jz, jt are bins 0..63 mapped to a = j/63*2-1 and then
+in token slot k-1; jy, jz, jt are bins 0..126 mapped to a = j/126*2-1 and then
 y = 0.6 + 0.6 a_y, z = 0.2 + 0.1 a_z, theta = pi/2 a_t about world x (x is fixed at 1.3).
 Reward 0.1 on every step that ends with a standing bridge; horizon 30, the last step is
 marked `truncated` so the learner bootstraps it.
@@ -20,7 +20,11 @@ from ..planner.motion import HELD_TOL
 from .observation import in_reach, observe_arrays
 
 WORLD_FRAME = _pb.WORLD_FRAME
-N_BINS = 64
+# 127 bins per pose dimension, a departure from the paper's 64 (FACTS §1.7): 9.4 mm in y instead
+# of 19 mm, the difference between 0.62 and 0.80 for the scripted designer on the clearance low
+# level (bench/ceiling.py). The paper's grid nests in this one (its bin j is our 2j), so 64-bin
+# policies load and act as before (policy_file.load_policy).
+N_BINS = 127
 HORIZON = 30
 REWARD = 0.1
 Y_CENTRE, Y_SCALE = 0.6, 0.6

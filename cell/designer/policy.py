@@ -34,7 +34,7 @@ class PolicyConfig:
     heads: int = 1
     layers: int = 3
     block: str = "reference"        # "reference" (post-LN, no FFN residual) | "standard" (pre-LN)
-    n_bins: int = 64
+    n_bins: int = 127              # env.N_BINS (the paper: 64)
     max_blocks: int = 7
     token_dim: int = 17
 
@@ -354,3 +354,39 @@ class InverseDynamics(nn.Module):
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+# -- finer pose bins -------------------------------------------------------------------------
+def _widen_rows(w: torch.Tensor, n_new: int, fill: str, keep_tail: int = 0) -> torch.Tensor:
+    """Rows 0..n_old-1 of a pose head's weight or bias as rows of an n_new-bin head, where old
+    bin j is new bin j * f (f = (n_new-1)/(n_old-1), both grids span the same range). A new
+    bin between two old ones gets the mean of its neighbours' rows ("interp": the policy's
+    mass spreads over the finer grid, its argmax stays) or a constant MASK logit ("mask":
+    never chosen, so the policy acts exactly as before). `keep_tail` rows after the bins
+    (the inverse-dynamics head's out-of-reach class) are carried over as they are."""
+    n_old = w.shape[0] - keep_tail
+    f = (n_new - 1) // (n_old - 1)
+    out = w.new_zeros((n_new + keep_tail, *w.shape[1:]))
+    for j in range(n_new):
+        lo, r = divmod(j, f)
+        if r == 0:
+            out[j] = w[lo]
+        elif fill == "interp":
+            out[j] = w[lo] + (w[lo + 1] - w[lo]) * (r / f)
+        elif w.dim() == 1:                    # mask: zero weights, MASK bias
+            out[j] = MASK
+    out[n_new:] = w[n_old:]
+    return out
+
+
+def widen_bins(state: dict, n_old: int, n_new: int, fill: str = "mask", keep_tail: int = 0) -> dict:
+    """A state dict of an n_old-bin ActorCritic (keep_tail=0) or InverseDynamics (keep_tail=1)
+    as one of an n_new-bin module; the grids must nest ((n_new-1) a multiple of (n_old-1))."""
+    if n_old == n_new:
+        return dict(state)
+    if n_old < 2 or n_new < n_old or (n_new - 1) % (n_old - 1):
+        raise ValueError(f"{n_old} bins do not nest in {n_new}")
+    if fill not in ("mask", "interp"):
+        raise ValueError(f"fill must be 'mask' or 'interp', got {fill!r}")
+    return {k: _widen_rows(v, n_new, fill, keep_tail) if k.startswith("pose_heads.") else v
+            for k, v in state.items()}

@@ -17,7 +17,7 @@ from ..errors import UsageError
 from ..scene import BLOCK_HALF_W, CLIFF_HALF, CLIFF_X, L, MAX_BLOCKS
 from . import env as E
 from .observation import TOKEN_DIM, VEL_SCALE
-from .policy import ActorCritic, InverseDynamics, PolicyConfig
+from .policy import ActorCritic, InverseDynamics, PolicyConfig, widen_bins
 
 CARD = "policy.json"
 WEIGHTS = "weights.safetensors"
@@ -104,13 +104,18 @@ def policy_from_checkpoint(path):
     mode, the checkpoint's dict: counters such as `env_steps` and `iter`)."""
     import torch
     state = torch.load(path, weights_only=False, map_location="cpu")
-    model = ActorCritic(PolicyConfig.from_dict(state["cfg"]["policy"]))
-    model.load_state_dict(state["model"])
+    cfg = PolicyConfig.from_dict(state["cfg"]["policy"])
+    model = ActorCritic(PolicyConfig.from_dict({**cfg.to_dict(), "n_bins": E.N_BINS}))
+    model.load_state_dict(widen_bins(state["model"], cfg.n_bins, E.N_BINS))
     return model.eval(), state
 
 
-def load_policy(folder, with_aux: bool = False):
-    """-> (ActorCritic in eval mode, card[, InverseDynamics])."""
+def load_policy(folder, with_aux: bool = False, widen: str = "mask"):
+    """-> (ActorCritic in eval mode, card[, InverseDynamics]).
+
+    Weights made with coarser pose bins (the paper's 64) come out on this code's grid:
+    widen="mask" never picks the new in-between bins, so the policy acts exactly as it did;
+    "interp" gives them the mean of their neighbours' logits (what fine-tuning starts from)."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
     folder = Path(folder)
@@ -119,27 +124,48 @@ def load_policy(folder, with_aux: bool = False):
         cfg = PolicyConfig.from_dict(card["architecture"])
     except (KeyError, TypeError, ValueError) as e:
         raise PolicyError(f"policy {folder}: architecture in the card is not usable ({e})") from None
-    want = spec_hash(spec(cfg.max_blocks))
-    if card.get("spec_hash") != want:
-        raise PolicyError(f"policy {folder}: made for observation/action spec {card.get('spec_hash')}, "
-                          f"this code uses {want}")
+    n_old = _check_spec(folder, card, cfg)
     try:
         tensors = load_file(str(folder / WEIGHTS))
     except FileNotFoundError:
         raise PolicyError(f"policy {folder}: no {WEIGHTS}") from None
     except (SafetensorError, OSError, ValueError) as e:
         raise PolicyError(f"policy {folder}: {WEIGHTS} is corrupt ({str(e).splitlines()[0][:80]})") from None
+    if n_old != E.N_BINS:
+        cfg = PolicyConfig.from_dict({**cfg.to_dict(), "n_bins": E.N_BINS})
     model = ActorCritic(cfg)
     try:
-        model.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("policy.")})
-    except RuntimeError as e:
+        model.load_state_dict(widen_bins({k[7:]: v for k, v in tensors.items() if k.startswith("policy.")},
+                                         n_old, E.N_BINS, widen))
+    except (RuntimeError, ValueError, IndexError) as e:
         raise PolicyError(f"policy {folder}: weights do not match the card's architecture "
                           f"({str(e).splitlines()[0][:100]})") from None
     model.eval()
+    if n_old != E.N_BINS:
+        card = {**card, "widened_from_bins": n_old}
     if not with_aux:
         return model, card
     aux = InverseDynamics(cfg)
     aux_t = {k[4:]: v for k, v in tensors.items() if k.startswith("aux.")}
     if aux_t:
-        aux.load_state_dict(aux_t)
+        aux.load_state_dict(widen_bins(aux_t, n_old, E.N_BINS, widen, keep_tail=1))
     return model, card, aux
+
+
+def _check_spec(folder, card: dict, cfg: PolicyConfig) -> int:
+    """-> the pose bins the weights were made with. A card whose spec differs from this code's
+    only in a coarser grid that nests in ours (the paper's 64 bins in our 127: old bin j is
+    our bin 2j) is accepted; anything else is refused."""
+    want = spec_hash(spec(cfg.max_blocks))
+    if card.get("spec_hash") == want:
+        return E.N_BINS
+    theirs = card.get("spec")
+    n_old = theirs.get("action", {}).get("bins") if isinstance(theirs, dict) else None
+    if (isinstance(n_old, int) and 2 <= n_old < E.N_BINS and (E.N_BINS - 1) % (n_old - 1) == 0
+            and cfg.n_bins == n_old and spec_hash(theirs) == card.get("spec_hash")):
+        ours = spec(cfg.max_blocks)
+        ours["action"]["bins"] = n_old
+        if spec_hash(ours) == card.get("spec_hash"):
+            return n_old
+    raise PolicyError(f"policy {folder}: made for observation/action spec {card.get('spec_hash')}, "
+                      f"this code uses {want}")

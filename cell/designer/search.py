@@ -55,7 +55,7 @@ import torch
 
 from ..scene import MAX_BLOCKS, SLOT_Z, SLOTS, Scene
 from ..sim_twin.world import FAST, scene_from_state
-from .env import HORIZON, DesignEnv, Placement, decode, pad_skyline
+from .env import HORIZON, N_BINS, DesignEnv, Placement, decode, pad_skyline
 from .observation import in_reach, observe
 
 NOOP = (0, 0, 0, 0)
@@ -400,7 +400,7 @@ class Search:
         cands, seen = [], set()
         for _ in range(self.max_draws * k):
             cls = int(rng.integers(0, n + 1))
-            a = NOOP if cls == 0 else (cls, *(int(x) for x in rng.integers(0, 64, 3)))
+            a = NOOP if cls == 0 else (cls, *(int(x) for x in rng.integers(0, N_BINS, 3)))
             if a not in seen:
                 seen.add(a)
                 cands.append(a)

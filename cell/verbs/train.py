@@ -173,6 +173,7 @@ def _resolve_resume(name) -> Path:
 def run(args) -> int:
     import torch
     from ..designer.ppg import ScalarLog, Trainer, TrainConfig
+    from ..designer.env import N_BINS
     from ..designer.policy_file import load_policy, read_card, record_training, save_policy
 
     if args.backend == "ray":
@@ -185,6 +186,10 @@ def run(args) -> int:
         ck = _resolve_resume(args.resume)
         saved = torch.load(ck / "trainer.pt", weights_only=False, map_location="cpu")
         cfg = TrainConfig(**{f.name: saved["cfg"][f.name] for f in fields(TrainConfig) if f.name in saved["cfg"]})
+        bins = cfg.policy.get("n_bins", 64)
+        if bins != N_BINS:
+            raise UsageError(f"--resume {args.resume}: trained with {bins} pose bins, this code uses {N_BINS}; "
+                             f"start a new run from its export with --init")
         cfg.n_choices = tuple(cfg.n_choices)
         if "repair" not in saved["cfg"]:   # a run from before target repair goes on without it
             cfg.repair = False
@@ -210,7 +215,8 @@ def run(args) -> int:
         if (run_dir / "checkpoint" / "trainer.pt").exists():
             raise UsageError(f"run {run_dir.name} exists; use --resume {run_dir.name} or another --run")
         if args.init:
-            init, _ = load_policy(args.init)
+            # a coarser-grid policy (the paper's 64 bins) starts with its mass spread over ours
+            init, _ = load_policy(args.init, widen="interp")
     run_dir.mkdir(parents=True, exist_ok=True)
     export = Path(args.export) if args.export else None
     resume_point = Path(args.resume_point) if args.resume_point else (export / "resume" if export else None)

@@ -4,7 +4,7 @@ import torch
 
 from cell.cli import main
 from cell.designer.demos import demo_pool
-from cell.designer.env import DesignEnv
+from cell.designer.env import N_BINS, DesignEnv
 from cell.designer.ppg import TrainConfig, Trainer
 
 
@@ -14,7 +14,7 @@ def test_the_pool_is_a_function_of_the_seed_and_holds_unfinished_wide_bridges():
     assert sa["built"] >= 3 and len(a) == sa["states"] >= 2 * sa["built"] - 1
     # one (obs, action) pair per step of each build: the restart states plus each first step
     assert len(pa.actions) == len(pa.obs) == sa["pairs"] == len(a) + sa["built"]
-    assert (pa.actions[:, 0] >= 1).all() and (pa.actions[:, 1:] < 64).all()
+    assert (pa.actions[:, 0] >= 1).all() and (pa.actions[:, 1:] < N_BINS).all()
     assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
     assert not (len(a) == len(c) and all(np.array_equal(x, y) for x, y in zip(a, c)))
     env = DesignEnv(seed=0)

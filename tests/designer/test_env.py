@@ -54,14 +54,16 @@ def token_pos(obs, i):
 # -- encode / decode -----------------------------------------------------------------------------
 def test_decode_ranges_and_noop():
     assert decode((0, 5, 6, 7)) is None
-    lo, hi = decode((1, 0, 0, 0)), decode((7, 63, 63, 63))
+    lo, hi = decode((1, 0, 0, 0)), decode((7, N_BINS - 1, N_BINS - 1, N_BINS - 1))
     assert (lo.index, lo.y, lo.z, lo.theta) == pytest.approx((0, 0.0, 0.1, -math.pi / 2))
     assert (hi.index, hi.y, hi.z, hi.theta) == pytest.approx((6, 1.2, 0.3, math.pi / 2))
     assert lo.pos == (CLIFF_X, lo.y, lo.z)
     q = Placement(0, 0.6, 0.2, math.pi / 2).quat
     assert q == pytest.approx((math.sqrt(0.5), 0, 0, math.sqrt(0.5)))
-    # theta = 0 and y = 0.6 are not representable with 64 bins
-    assert min(abs(bin_to_unit(j)) for j in range(N_BINS)) == pytest.approx(1 / 63)
+    # 127 bins (the paper's 64 cannot represent theta = 0 or y = 0.6): the centre is a bin, and
+    # the paper's bin j is bin 2j here
+    assert N_BINS == 127 and bin_to_unit((N_BINS - 1) // 2) == 0.0
+    assert [bin_to_unit(2 * j) for j in range(64)] == pytest.approx([j / 63 * 2 - 1 for j in range(64)])
 
 
 def test_encode_decode_round_trip_on_bins():
@@ -353,8 +355,9 @@ def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
     from cell.sim_twin.world import FAST
     scene = make_scene([0.2, 0.2, 0.2], gap=0.4, valley_y=0.6)
     first = encode(0, 0.514, 0.1, 1.5708)                  # a standing pier in the valley
-    cases = (("clearance", False, 2, False), ("clearance", False, 3, True), ("clearance", True, 2, True),
-             ("clearance", True, 1, False), ("teleport", True, 2, True))
+    # shifts in y bins of 9.4 mm
+    cases = (("clearance", False, 4, False), ("clearance", False, 6, True), ("clearance", True, 4, True),
+             ("clearance", True, 2, False), ("teleport", True, 4, True))
     for low, repair, shift, moved in cases:
         env = DesignEnv(profile=FAST, low_level=low, repair=repair)
         env.reset(scene=scene)

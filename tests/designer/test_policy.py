@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from cell.designer.env import N_BINS
 from cell.designer.observation import observe_arrays
 from cell.designer.policy import (MASK, ActionDist, ActorCritic, InverseDynamics, PolicyConfig,
                                   count_parameters, token_masks)
@@ -60,12 +61,16 @@ def test_random_obs_has_absent_slots():
 
 
 def test_parameter_counts_match_reference():
-    ac, aux = ActorCritic(), InverseDynamics()
+    paper = PolicyConfig(n_bins=64)
+    ac, aux = ActorCritic(paper), InverseDynamics(paper)
     enc = count_parameters(ac.encoder)
     assert enc == 81_088                          # FACTS §2
     assert count_parameters(ac) - enc == 20_995   # FACTS prints 21,005; its total implies 20,995
     assert count_parameters(aux) == 25_413
     assert count_parameters(ac) + count_parameters(aux) == 127_496
+    # our 127 bins: 63 more outputs on each of the three pose heads of both
+    assert count_parameters(ActorCritic()) - count_parameters(ac) == 3 * 63 * (64 + 1)
+    assert count_parameters(InverseDynamics()) - count_parameters(aux) == 3 * 63 * (128 + 1)
 
 
 def test_config_roundtrip_and_validation():
@@ -89,7 +94,7 @@ def test_absent_slots_and_cliffs_never_sampled(ac):
     assert moved.all()        # the no-op logit (~0) loses against +50 every time
     assert selectable[torch.arange(len(obs)), cls - 1].all()
     assert torch.isfinite(logp).all() and torch.isfinite(value).all()
-    assert ((acts[:, 1:] >= 0) & (acts[:, 1:] < 64)).all()
+    assert ((acts[:, 1:] >= 0) & (acts[:, 1:] < N_BINS)).all()
 
 
 def test_sampling_frequencies_follow_probabilities():
@@ -205,7 +210,7 @@ def test_kl_accepts_actiondist():
     obs = random_obs(8)
     d = ac.dist(obs)
     assert isinstance(d, ActionDist)
-    assert d.id_logits.shape == (8, T + 1) and d.pose_logits.shape == (8, T, 3, 64)
+    assert d.id_logits.shape == (8, T + 1) and d.pose_logits.shape == (8, T, 3, N_BINS)
     torch.testing.assert_close(ac.kl(d, obs), ac.kl(d.tensors(), obs))
 
 
@@ -279,7 +284,7 @@ def test_inverse_dynamics_learns_fixed_batch(block):
     assert losses[-1] < 0.7 * losses[0]
 
 
-def test_inverse_dynamics_oor_targets_class_64():
+def test_inverse_dynamics_oor_targets_the_class_after_the_bins():
     torch.manual_seed(0)
     ac, aux = ActorCritic(), InverseDynamics()
     obs_t, obs_t1, acts, oor = _aux_batch(32, 2, noop_frac=0.0)
@@ -288,7 +293,7 @@ def test_inverse_dynamics_oor_targets_class_64():
     # bias the out-of-reach class: the loss must drop when every sample is out of reach
     with torch.no_grad():
         for h in aux.pose_heads:
-            h.bias[64] = 20.0
+            h.bias[N_BINS] = 20.0
     all_oor = aux.loss(f0, f1, m, acts, torch.ones(32, dtype=torch.bool))
     none_oor = aux.loss(f0, f1, m, acts, torch.zeros(32, dtype=torch.bool))
     assert all_oor < none_oor - 10

@@ -11,7 +11,7 @@ import torch
 
 from cell.designer import search as S
 from cell.designer.baselines import Ceiling, Scripted, open_loop, random_search
-from cell.designer.env import DesignEnv
+from cell.designer.env import N_BINS, DesignEnv
 from cell.designer.policy import MASK, ActionDist, ActorCritic
 from cell.sim_twin.world import FAST
 from cell.tasks import HEADLINE, TaskConfig
@@ -63,7 +63,7 @@ class ScriptedPrior(torch.nn.Module):
         obs = torch.as_tensor(obs, dtype=torch.float32)
         b, t = obs.shape[0], obs.shape[1]
         idl = torch.full((b, t + 1), MASK)
-        pose = torch.zeros((b, t, 3, 64))
+        pose = torch.zeros((b, t, 3, N_BINS))
         for r in range(b):
             present = obs[r, :t - 2, 12:15].norm(dim=-1) > 0
             idl[r, 0] = 0.0

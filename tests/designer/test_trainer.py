@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from cell.cli import main
-from cell.designer.policy import ActorCritic
-from cell.designer.policy_file import CARD, WEIGHTS, PolicyError, load_policy, save_policy
+from cell.designer.env import N_BINS, DesignEnv
+from cell.designer.policy import ActorCritic, PolicyConfig
+from cell.designer.policy_file import CARD, WEIGHTS, PolicyError, load_policy, save_policy, spec_hash
 from cell.designer.ppg import TrainConfig, Trainer
 
 
@@ -107,6 +108,60 @@ def test_policy_folder_round_trip_and_refusals(tmp_path, capsys):
     assert main(["eval", "--policy", str(tmp_path / "missing")]) == 2
 
 
+def _save_paper_grid_policy(folder, seed=0):
+    """A policy on the paper's 64 bins, its card saying so, as sessions before 11 saved them."""
+    from cell.designer.policy_file import spec
+    torch.manual_seed(seed)
+    m = ActorCritic(PolicyConfig(n_bins=64))
+    with torch.no_grad():                                  # peaked pose heads, as a trained policy
+        for h in m.pose_heads:
+            h.weight.normal_(0, 1.0)
+            h.bias.normal_(0, 2.0)
+    save_policy(folder, m, dict(name="paper-grid"))
+    card = json.loads((folder / CARD).read_text())
+    card["spec"] = spec()
+    card["spec"]["action"]["bins"] = 64
+    card["spec_hash"] = spec_hash(card["spec"])
+    (folder / CARD).write_text(json.dumps(card))
+    return m.eval()
+
+
+def test_a_paper_grid_policy_loads_on_the_finer_grid_and_acts_as_before(tmp_path):
+    """The paper's bin j is our bin 2j: widened with "mask" the policy puts exactly its old
+    probabilities on the even bins and none in between; with "interp" (fine-tuning's start) its
+    argmax is unchanged and the in-between bins get mass."""
+    old = _save_paper_grid_policy(tmp_path / "p")
+    masked, card = load_policy(tmp_path / "p")
+    interp, _ = load_policy(tmp_path / "p", widen="interp")
+    assert card["widened_from_bins"] == 64 and masked.cfg.n_bins == N_BINS == 127
+    env = DesignEnv(seed=4)
+    obs, o = [], env.reset()
+    for _ in range(12):
+        obs.append(o)
+        a, _, _ = old.act(torch.as_tensor(o[None]), generator=torch.Generator().manual_seed(len(obs)))
+        o = env.step(tuple(int(x) for x in a[0]))[0]
+    env.world.close()
+    obs = torch.as_tensor(np.stack(obs))
+    p_old, p_new = old.dist(obs).pose_logp.exp(), masked.dist(obs).pose_logp.exp()
+    torch.testing.assert_close(p_new[..., 0::2], p_old)
+    assert p_new[..., 1::2].max() == 0.0
+    a_old, lp_old, v_old = old.act(obs, deterministic=True)
+    for m in (masked, interp):
+        a_new, lp_new, v_new = m.act(obs, deterministic=True)
+        assert torch.equal(a_new[:, 0], a_old[:, 0]) and torch.equal(a_new[:, 1:], 2 * a_old[:, 1:])
+        torch.testing.assert_close(v_new, v_old)
+    torch.testing.assert_close(masked.act(obs, deterministic=True)[1], lp_old)
+    assert interp.dist(obs).pose_logp.exp()[..., 1::2].min() > 0.0
+    # a card whose architecture does not match its grid, or a grid that does not nest, is refused
+    for bins, arch in ((64, 127), (50, 50)):
+        card = json.loads((tmp_path / "p" / CARD).read_text())
+        card["spec"]["action"]["bins"], card["architecture"]["n_bins"] = bins, arch
+        card["spec_hash"] = spec_hash(card["spec"])
+        (tmp_path / "p" / CARD).write_text(json.dumps(card))
+        with pytest.raises(PolicyError, match="spec"):
+            load_policy(tmp_path / "p")
+
+
 def test_ray_backend_runs_rollouts(tmp_path):
     pytest.importorskip("ray")
     t = Trainer(tiny(), tmp_path)
@@ -200,5 +255,11 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     assert main(["train", "--run", str(tmp_path / "z"), "--refusal-penalty", "nan", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "w"), "--gap-min", "0.7", "--quiet"]) == 2
     assert main(["train", "--resume", str(run), "--gap-min", "0.8", "--gap-max", "0.7", "--quiet"]) == 2
+    # a run on the paper's 64 bins does not resume on our 127 (its export fine-tunes with --init)
+    saved = torch.load(ck, weights_only=False)
+    saved["cfg"]["policy"]["n_bins"] = 64
+    torch.save(saved, ck)
+    assert main(["train", "--resume", str(run), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 7 and all(line.startswith("cell: error: --") for line in err)
+    assert len(err) == 8 and all(line.startswith("cell: error: --") for line in err)
+    assert "64 pose bins" in err[-1] and "--init" in err[-1]
