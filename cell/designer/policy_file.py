@@ -161,8 +161,8 @@ def _check_spec(folder, card: dict, cfg: PolicyConfig) -> int:
         return E.N_BINS
     theirs = card.get("spec")
     n_old = theirs.get("action", {}).get("bins") if isinstance(theirs, dict) else None
-    if (isinstance(n_old, int) and 2 <= n_old < E.N_BINS and (E.N_BINS - 1) % (n_old - 1) == 0
-            and cfg.n_bins == n_old and spec_hash(theirs) == card.get("spec_hash")):
+    if isinstance(n_old, int) and 2 <= n_old < E.N_BINS and (E.N_BINS - 1) % (n_old - 1) == 0 \
+            and cfg.n_bins == n_old:
         ours = spec(cfg.max_blocks)
         ours["action"]["bins"] = n_old
         if spec_hash(ours) == card.get("spec_hash"):
