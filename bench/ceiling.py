@@ -30,7 +30,7 @@ import torch  # noqa: E402
 from cell.designer import scripted  # noqa: E402
 from cell.designer.baselines import Scripted  # noqa: E402
 from cell.designer.env import (HORIZON, N_BINS, THETA_SCALE, Y_CENTRE, Y_SCALE, Z_CENTRE,  # noqa: E402
-                               Z_SCALE, DesignEnv)
+                               Z_SCALE, DesignEnv, unit_to_bin)
 from cell.designer.evaluate import summarise  # noqa: E402
 from cell.designer.policy_file import load_policy  # noqa: E402
 from cell.designer.search import NOOP, as_state  # noqa: E402
@@ -51,7 +51,7 @@ def on_grid(p, bins: int) -> tuple:
     this code's (the paper's 64 bins are our even bins), snapped from the continuous pose."""
     f = (N_BINS - 1) // (bins - 1)
     units = ((p.y - Y_CENTRE) / Y_SCALE, (p.z - Z_CENTRE) / Z_SCALE, p.theta / THETA_SCALE)
-    return (p.index + 1, *(f * int(np.clip(round((u + 1) / 2 * (bins - 1)), 0, bins - 1)) for u in units))
+    return (p.index + 1, *(f * unit_to_bin(u, bins) for u in units))
 
 
 def main(argv=None) -> int:

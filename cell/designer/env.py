@@ -36,8 +36,9 @@ def bin_to_unit(j) -> float:
     return j / (N_BINS - 1) * 2.0 - 1.0
 
 
-def unit_to_bin(a) -> int:
-    return int(np.clip(round((a + 1.0) / 2.0 * (N_BINS - 1)), 0, N_BINS - 1))
+def unit_to_bin(a, bins: int = N_BINS) -> int:
+    """The nearest of `bins` evenly spaced points over [-1, 1] (another grid: bench/ceiling.py)."""
+    return int(np.clip(round((a + 1.0) / 2.0 * (bins - 1)), 0, bins - 1))
 
 
 @dataclass(frozen=True)

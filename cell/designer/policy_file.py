@@ -10,6 +10,7 @@ import hashlib
 import json
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 
@@ -105,7 +106,7 @@ def policy_from_checkpoint(path):
     import torch
     state = torch.load(path, weights_only=False, map_location="cpu")
     cfg = PolicyConfig.from_dict(state["cfg"]["policy"])
-    model = ActorCritic(PolicyConfig.from_dict({**cfg.to_dict(), "n_bins": E.N_BINS}))
+    model = ActorCritic(replace(cfg, n_bins=E.N_BINS))
     model.load_state_dict(widen_bins(state["model"], cfg.n_bins, E.N_BINS))
     return model.eval(), state
 
@@ -132,7 +133,7 @@ def load_policy(folder, with_aux: bool = False, widen: str = "mask"):
     except (SafetensorError, OSError, ValueError) as e:
         raise PolicyError(f"policy {folder}: {WEIGHTS} is corrupt ({str(e).splitlines()[0][:80]})") from None
     if n_old != E.N_BINS:
-        cfg = PolicyConfig.from_dict({**cfg.to_dict(), "n_bins": E.N_BINS})
+        cfg, card = replace(cfg, n_bins=E.N_BINS), {**card, "widened_from_bins": n_old}
     model = ActorCritic(cfg)
     try:
         model.load_state_dict(widen_bins({k[7:]: v for k, v in tensors.items() if k.startswith("policy.")},
@@ -141,8 +142,6 @@ def load_policy(folder, with_aux: bool = False, widen: str = "mask"):
         raise PolicyError(f"policy {folder}: weights do not match the card's architecture "
                           f"({str(e).splitlines()[0][:100]})") from None
     model.eval()
-    if n_old != E.N_BINS:
-        card = {**card, "widened_from_bins": n_old}
     if not with_aux:
         return model, card
     aux = InverseDynamics(cfg)
