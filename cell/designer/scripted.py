@@ -333,7 +333,42 @@ class ClosedLoop:
         return n < len(decks) - 1 or y + ln / 2 >= self.faces[1] + MIN_OVERLAP
 
     def _rests_on(self, upper: Placement, lower: Placement) -> bool:
-        """A later placement on or across an earlier one: the earlier cannot be re-placed."""
-        def half_y(q):
-            return 0.5 * (abs(math.cos(q.theta)) * self.lengths[q.index] + abs(math.sin(q.theta)) * PIER_W)
-        return upper.z > lower.z and abs(upper.y - lower.y) < half_y(upper) + half_y(lower)
+        return _rests_on(upper, lower, self.lengths)
+
+
+class Expert:
+    """The scripted designer asked about any state, for labelling the learned designer's own
+    states (DAgger-style, demos.py). The layout depends on the blocks' lengths and the cliffs
+    only, never on where the blocks lie, so it is computed once per task; the move from a
+    state is the first planned placement whose block is not in place, unless something in
+    place rests on it (the script would give up there). `label(scene)` -> Placement or None."""
+
+    def __init__(self, joint_gap: float | None = None, cache: int = 4096):
+        self.gap, self.cache, self.plans = joint_gap, cache, {}
+
+    def plan(self, scene: Scene) -> list:
+        key = (tuple(round(f, 5) for f in scene.faces), tuple(round(b.length, 5) for b in scene.blocks))
+        if key not in self.plans:
+            if len(self.plans) >= self.cache:
+                self.plans.pop(next(iter(self.plans)))
+            self.plans[key] = plan(scene, self.gap)
+        return self.plans[key]
+
+    def label(self, scene: Scene):
+        pl = self.plan(scene)
+        lengths = [b.length for b in scene.blocks]
+        placed = [in_place(scene.blocks[p.index], p) for p in pl]
+        for k, p in enumerate(pl):
+            if placed[k]:
+                continue
+            if any(placed[j] and _rests_on(pl[j], p, lengths) for j in range(k + 1, len(pl))):
+                return None
+            return p
+        return None
+
+
+def _rests_on(upper: Placement, lower: Placement, lengths) -> bool:
+    """A later placement on or across an earlier one: the earlier cannot be re-placed."""
+    def half_y(q):
+        return 0.5 * (abs(math.cos(q.theta)) * lengths[q.index] + abs(math.sin(q.theta)) * PIER_W)
+    return upper.z > lower.z and abs(upper.y - lower.y) < half_y(upper) + half_y(lower)

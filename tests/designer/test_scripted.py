@@ -228,3 +228,24 @@ def test_the_controller_ends_a_build_when_the_scripted_designer_has_nothing_furt
         a.close()
     assert rep.fault is None and not rep.verified
     assert rep.steps == 0 and rep.moves == 0 and not moves
+
+
+def test_the_expert_names_the_first_planned_block_not_in_place_from_any_state(scene):
+    """scripted.Expert labels a state with the script's next move; the state need not be one
+    the script reached (DAgger-style labels of the learned designer's own states)."""
+    plan = scripted.plan(scene)
+    ex = scripted.Expert()
+    assert ex.label(scene) == plan[0]
+    put(scene, plan[0])
+    assert ex.label(scene) == plan[1]
+    start = scene.blocks[plan[2].index].pos
+    put(scene, plan[2])                      # a later block already where it belongs: skipped
+    assert ex.label(scene) == plan[1]
+    put(scene, plan[0], dy=0.05)             # the pier knocked out of place under a deck in place:
+    assert ex.label(scene) is None           # the script would give up here, so no label
+    scene.blocks[plan[2].index].pos = start  # the deck back in its slot: the pier is asked for again
+    assert ex.label(scene) == plan[0]
+    for p in plan:
+        put(scene, p)
+    assert ex.label(scene) is None           # nothing left to do
+    assert len(ex.plans) == 1                # one layout per task, whatever the blocks' poses
