@@ -8,6 +8,9 @@ The same headline tasks (7 blocks, gaps 0.55-0.75 m) for four designers:
     10 N release force, success at the end);
   - scripted, N bins + clearance: the same under the clearance low level (a target that sinks
     into a neighbour is repaired or refused, what the motion generator does);
+  - scripted, 127 bins + clearance + the policy's y errors: each planned y bin moved by an
+    error drawn from the policy's own (argmax y bin - scripted y bin) on held-out scripted
+    states (the demonstration pool of other seeds): how precise a clone of the script must be;
   - the policy, argmax, under the clearance low level (`cell eval --low-level clearance`).
 The scripted designer on the bins is a yardstick for what a designer limited to the bins can
 reach here, not a bound: a learned one may find layouts the script does not.
@@ -54,6 +57,21 @@ def on_grid(p, bins: int) -> tuple:
     return (p.index + 1, *(f * unit_to_bin(u, bins) for u in units))
 
 
+def clone_errors(model, tasks: int = 150, seed: int = 77) -> dict:
+    """How well the policy's argmax reproduces the scripted designer's moves on its builds
+    (demos.demo_pool under clearance, a seed apart from training's): ID accuracy, and the signed
+    y-bin error where the ID is the script's."""
+    from cell.designer.demos import demo_pool
+    pool = demo_pool(tasks, seed, low_level="clearance")
+    with torch.no_grad():
+        act, _, _ = model.act(torch.as_tensor(pool.obs), deterministic=True)
+    act, want = act.numpy(), pool.actions
+    same = act[:, 0] == want[:, 0]
+    err = (act[same, 1] - want[same, 1]).astype(int)
+    return dict(pairs=len(want), id_accuracy=float(same.mean()), y_exact=float(np.mean(err == 0)),
+                y_within_1=float(np.mean(np.abs(err) <= 1)), y_errors=err)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default="policies/bridge-xarm7")
@@ -70,6 +88,8 @@ def main(argv=None) -> int:
     scenes = [sample_task(rng, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]), n=7)
               for _ in range(a.tasks)]
     gaps = [s.faces[1] - s.faces[0] for s in scenes]
+    clone = clone_errors(model)
+    noise = np.random.default_rng([a.seed, 5])
     rows = {}
     with Scripted(quantize=False) as d:
         rows["scripted, continuous"] = [d.design(as_state(s)).success for s in scenes]
@@ -84,6 +104,14 @@ def main(argv=None) -> int:
                 out.append(episode(env, s, lambda t, obs: plan[t] if t < len(plan) else NOOP))
             rows[f"scripted, {bins} bins" + (" + clearance" if low == "clearance" else "")] = out
         if low == "clearance":
+            out = []
+            for s in scenes:
+                plan = [on_grid(p, N_BINS) for p in scripted.plan(s)]
+                plan = [(k, int(np.clip(y + noise.choice(clone["y_errors"]), 0, N_BINS - 1)), z, t)
+                        for k, y, z, t in plan]
+                out.append(episode(env, s, lambda t, obs: plan[t] if t < len(plan) else NOOP))
+            rows[f"scripted, {N_BINS} bins + clearance + policy's y errors"] = out
+        if low == "clearance":
             def argmax(t, obs):
                 with torch.no_grad():
                     act, _, _ = model.act(torch.as_tensor(obs[None]), deterministic=True)
@@ -94,12 +122,15 @@ def main(argv=None) -> int:
     table = {name: summarise([(7, bool(k), g) for k, g in zip(ok, gaps)]) for name, ok in rows.items()}
     first = next(iter(table.values()))["by_gap"]        # the same tasks, so the same bands, in each
     bands = list(first)
-    print(f"{'designer':36s} {'all':>6s}" + "".join(f" {b:>9s}" for b in bands))
-    print(f"{'tasks':36s} {a.tasks:6d}" + "".join(f" {first[b]['episodes']:9d}" for b in bands))
+    print(f"{'designer':52s} {'all':>6s}" + "".join(f" {b:>9s}" for b in bands))
+    print(f"{'tasks':52s} {a.tasks:6d}" + "".join(f" {first[b]['episodes']:9d}" for b in bands))
     for name, r in table.items():
-        print(f"{name:36s} {r['success_rate']:6.2f}" + "".join(f" {r['by_gap'][b]['success_rate']:9.2f}" for b in bands))
+        print(f"{name:52s} {r['success_rate']:6.2f}" + "".join(f" {r['by_gap'][b]['success_rate']:9.2f}" for b in bands))
+    print(f"the policy's argmax on {clone['pairs']} scripted states: ID {clone['id_accuracy']:.2f}, "
+          f"y bin exact {clone['y_exact']:.2f}, within one bin {clone['y_within_1']:.2f}")
     if a.json:
         print(json.dumps(dict(tasks=a.tasks, seed=a.seed, policy=a.policy,
+                              clone={k: v for k, v in clone.items() if k != "y_errors"},
                               designers={k: dict(success=r["success_rate"], by_gap=r["by_gap"]) for k, r in table.items()})))
     return 0
 

@@ -15,6 +15,7 @@ VERBS = {
     "build": "design and build a bridge (twin or xArm)",
     "design": "dry run: the instruction sequence and the twin's verdict, no motion planning",
     "train": "train a designer policy (PPG + PMR + inverse dynamics)",
+    "imitate": "DAgger: a policy clones the scripted designer on the states it reaches",
     "eval": "evaluate a policy on a task distribution",
     "plot": "write PNG training curves of a run",
     "replay": "summarise or re-drive a recorded run (.mcap)",

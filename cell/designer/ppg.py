@@ -85,13 +85,6 @@ class TrainConfig:
     # phase (-log pi(a_demo | s_demo), demo_bc_batch pairs per minibatch); 0 = none
     demo_bc_coef: float = 0.0
     demo_bc_batch: int = 256
-    # weight of behaviour cloning on the policy's own rollout states labelled with the scripted
-    # designer's move from there (DAgger-style, scripted.Expert; a departure from the paper,
-    # 0 = none): the fixed builds above only show states the script reaches, never the ones
-    # the policy gets itself into. The newest dagger_capacity labels are kept (not in checkpoints:
-    # a resumed run labels afresh).
-    dagger_coef: float = 0.0
-    dagger_capacity: int = 40_000
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -137,13 +130,6 @@ class Trainer:
             self.demos = self.demo.states if cfg.demo_rate > 0 else []
             self.demo_obs = torch.as_tensor(self.demo.obs, device=self.device)
             self.demo_act = torch.as_tensor(self.demo.actions, device=self.device)
-        self.expert = None
-        if cfg.dagger_coef > 0:
-            from .scripted import Expert
-            # teleport: decks end to end; clearance/motion: the gripper's joint gap (as the demos)
-            self.expert = Expert(joint_gap=0.0 if cfg.low_level == "teleport" else None)
-            self.dagger_obs = collections.deque(maxlen=cfg.dagger_capacity)
-            self.dagger_act = collections.deque(maxlen=cfg.dagger_capacity)
         self.recent = {n: collections.deque(maxlen=100) for n in cfg.n_choices}
         self.fifo = [collections.deque() for _ in range(cfg.n_envs)]
         self.dispatch_queue: list = []       # states ranked at the last recompute, not yet sent
@@ -212,10 +198,7 @@ class Trainer:
         t_roll = time.perf_counter() - t_start
         adv, ret = self.gae(roll)
         clock = time.perf_counter()
-        labelled = self.dagger_labels(roll) if self.expert is not None else {}
-        t_label, clock = time.perf_counter() - clock, time.perf_counter()
         stats = self.policy_phase(roll, adv)
-        stats.update(labelled)
         t_pi, clock = time.perf_counter() - clock, time.perf_counter()
         stats.update(self.aux_phase(roll, ret))
         t_aux, clock = time.perf_counter() - clock, time.perf_counter()
@@ -228,7 +211,7 @@ class Trainer:
         dt = time.perf_counter() - t_start
         self.train_seconds += dt
         stats.update(iteration=self.iter, env_steps=self.env_steps, seconds=dt, rollout_seconds=t_roll,
-                     policy_seconds=t_pi, aux_seconds=t_aux, pmr_seconds=t_pmr, label_seconds=t_label,
+                     policy_seconds=t_pi, aux_seconds=t_aux, pmr_seconds=t_pmr,
                      steps_per_s=cfg.batch / dt, rollout_steps_per_s=cfg.batch / max(t_roll, 1e-9),
                      **{f"hard_ratio_{n}": r for n, r in self.hard_ratio.items()})
         return stats
@@ -301,36 +284,6 @@ class Trainer:
             buf["demo_success"] = float(np.mean(demo_outcomes)) if demo_outcomes else float("nan")
         return buf
 
-    # -- DAgger-style labels ------------------------------------------------------------------
-    def dagger_labels(self, roll) -> dict:
-        """Every rollout state before its bridge stands, where the scripted designer has a
-        move, gets that move (in the policy's bins) as a label. Also reports how often the
-        policy's own sampled move already picked the expert's block."""
-        from ..sim_twin.world import scene_from_state
-        from .env import encode
-        S, E = roll["act"].shape[:2]
-        new = agree = 0
-        for t in range(S):
-            for e in range(E):
-                if roll["succ_t"][t, e]:
-                    continue
-                p = self.expert.label(scene_from_state(roll["states"][t][e])[0])
-                if p is None:
-                    continue
-                a = encode(p.index, p.y, p.z, p.theta)
-                self.dagger_obs.append(roll["obs"][t, e])
-                self.dagger_act.append(a)
-                new += 1
-                agree += int(roll["act"][t, e, 0]) == a[0]
-        return dict(dagger_new=new, dagger_size=len(self.dagger_act),
-                    dagger_agree=agree / new if new else float("nan"))
-
-    def _dagger_batch(self, n: int):
-        j = self.rng.integers(0, len(self.dagger_act), n)
-        obs = torch.as_tensor(np.stack([self.dagger_obs[i] for i in j]), device=self.device)
-        act = torch.as_tensor(np.array([self.dagger_act[i] for i in j], np.int64), device=self.device)
-        return obs, act
-
     # -- GAE with bootstrapped time limits ----------------------------------------------------
     def gae(self, roll):
         cfg = self.cfg
@@ -374,11 +327,6 @@ class Trainer:
                     logp_d, _, _ = self.model.evaluate(self.demo_obs[j], self.demo_act[j])
                     loss = loss + cfg.demo_bc_coef * (-logp_d.mean())
                     out["demo_bc_nll"].append(-logp_d.mean().item())
-                if self.expert is not None and self.dagger_act:
-                    o_d, a_d = self._dagger_batch(cfg.demo_bc_batch)
-                    logp_x, _, _ = self.model.evaluate(o_d, a_d)
-                    loss = loss + cfg.dagger_coef * (-logp_x.mean())
-                    out["dagger_nll"].append(-logp_x.mean().item())
                 self.opt_pi.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)

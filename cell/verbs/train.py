@@ -78,10 +78,6 @@ def add_args(p):
     p.add_argument("--demo-bc", type=float, default=None, metavar="COEF",
                    help="weight of behaviour cloning on the scripted builds' actions (a departure from the "
                         "paper, default 0; on --resume, overrides the run's)")
-    p.add_argument("--dagger", type=float, default=None, metavar="COEF",
-                   help="weight of behaviour cloning on the policy's own rollout states labelled with the "
-                        "scripted designer's move from there (DAgger-style; a departure from the paper, "
-                        "default 0; on --resume, overrides the run's)")
     p.add_argument("--demo-tasks", type=int, default=None, metavar="N",
                    help="scripted builds in the demonstration pool (default 600)")
     p.add_argument("--gap-min", type=float, default=None, metavar="M",
@@ -126,8 +122,7 @@ def _config_from_args(args):
                        checkpoint_every_s=args.checkpoint_every, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, device=args.device or "cpu",
                        threads=args.threads or 0, policy=pcfg.to_dict(), demo_rate=args.demo_resets or 0.0,
-                       demo_bc_coef=args.demo_bc or 0.0, demo_tasks=600 if args.demo_tasks is None else args.demo_tasks,
-                       dagger_coef=args.dagger or 0.0)
+                       demo_bc_coef=args.demo_bc or 0.0, demo_tasks=600 if args.demo_tasks is None else args.demo_tasks)
 
 
 def _check_demos(args):
@@ -135,8 +130,6 @@ def _check_demos(args):
         raise UsageError(f"--demo-resets: a probability in [0, 1], got {args.demo_resets}")
     if args.demo_bc is not None and not args.demo_bc >= 0:
         raise UsageError(f"--demo-bc: a weight >= 0, got {args.demo_bc}")
-    if args.dagger is not None and not (math.isfinite(args.dagger) and args.dagger >= 0):
-        raise UsageError(f"--dagger: a weight >= 0, got {args.dagger}")
     if args.demo_tasks is not None and args.demo_tasks < 1:
         raise UsageError(f"--demo-tasks: a positive count, got {args.demo_tasks}")
     if (args.gap_min is None) != (args.gap_max is None):
@@ -166,7 +159,6 @@ def _check_runtime(args):
 
 # options that may change on --resume what a run learns from there on: (argument, TrainConfig field)
 RESUME_OVERRIDES = (("demo_resets", "demo_rate"), ("demo_bc", "demo_bc_coef"), ("demo_tasks", "demo_tasks"),
-                    ("dagger", "dagger_coef"),
                     ("refusal_penalty", "refusal_penalty"), ("reach_penalty", "reach_penalty"))
 
 
@@ -243,8 +235,6 @@ def run(args) -> int:
     chunk = dict(start_steps=trainer.env_steps, start=time.strftime("%Y-%m-%dT%H:%M:%S"))
     if cfg.demo_rate or cfg.demo_bc_coef:
         chunk.update(demo_rate=cfg.demo_rate, demo_bc_coef=cfg.demo_bc_coef)
-    if cfg.dagger_coef:
-        chunk.update(dagger_coef=cfg.dagger_coef)
     if cfg.refusal_penalty or cfg.reach_penalty:
         chunk.update(refusal_penalty=cfg.refusal_penalty, reach_penalty=cfg.reach_penalty)
     if cfg.gap_range:
@@ -352,6 +342,5 @@ def _progress(trainer, cfg, stats, t0, start_steps):
           + (f"demo={stats['demo_success']:.2f} " if "demo_success" in stats else "")
           + (f"refused={stats['refused_fraction']:.2f} " if stats.get("refused_fraction") else "")
           + (f"bc={stats['demo_bc_nll']:.1f} " if "demo_bc_nll" in stats else "")
-          + (f"dagger={stats['dagger_nll']:.1f}/{stats['dagger_agree']:.2f} " if "dagger_nll" in stats else "")
           + f"pmr {stats.get('pmr_size', 0)} "
           f"ent {stats.get('entropy', 0):.2f}", file=sys.stderr, flush=True)

@@ -60,9 +60,8 @@ def test_bad_demo_arguments_are_one_line_and_exit_2(tmp_path, capsys):
     assert main(["train", "--run", str(tmp_path / "a"), "--demo-resets", "1.5", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "b"), "--demo-tasks", "0", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "c"), "--demo-bc", "-1", "--quiet"]) == 2
-    assert main(["train", "--run", str(tmp_path / "d"), "--dagger", "nan", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 4 and all(line.startswith(("cell: error: --demo-", "cell: error: --dagger")) for line in err)
+    assert len(err) == 3 and all(line.startswith("cell: error: --demo-") for line in err)
 
 
 def test_clearance_demonstrations_are_ones_the_clearance_low_level_accepts():
@@ -83,46 +82,3 @@ def test_clearance_demonstrations_are_ones_the_clearance_low_level_accepts():
         assert moved >= 1
     finally:
         env.world.close()
-
-
-def test_dagger_labels_the_policys_own_states_with_the_experts_move_and_clones_them(tmp_path):
-    """--dagger: every rollout state before its bridge stands gets the scripted designer's move
-    from there as a label; cloning them raises their likelihood under the policy."""
-    from cell.designer.env import encode
-    from cell.designer.scripted import Expert
-    from cell.sim_twin.world import scene_from_state
-    cfg = TrainConfig(n_envs=4, n_workers=2, steps_per_iter=30, minibatch=60, epochs=1, aux_epochs=1,
-                      eval_every=0, n_choices=(5,), hard_only=True, dagger_coef=1.0, low_level="clearance")
-    t = Trainer(cfg, tmp_path)
-    t.open_envs()
-    try:
-        roll = t.rollout()
-        stats = t.dagger_labels(roll)
-        n = stats["dagger_new"]
-        assert 0 < n <= int((~roll["succ_t"]).sum()) and len(t.dagger_act) == n
-        ex = Expert()
-        S, E = roll["act"].shape[:2]
-        k = 0
-        for s in range(S):                    # the same states, in order, carry the expert's move
-            for e in range(E):
-                if roll["succ_t"][s, e]:
-                    continue
-                p = ex.label(scene_from_state(roll["states"][s][e])[0])
-                if p is None:
-                    continue
-                assert t.dagger_act[k] == encode(p.index, p.y, p.z, p.theta)
-                assert np.array_equal(t.dagger_obs[k], roll["obs"][s, e])
-                k += 1
-        assert k == n
-        obs = torch.as_tensor(np.stack(t.dagger_obs))
-        act = torch.as_tensor(np.array(t.dagger_act, np.int64))
-        with torch.no_grad():
-            before = t.model.evaluate(obs, act)[0].mean().item()
-        for _ in range(3):
-            stats = t.iteration()
-        with torch.no_grad():
-            after = t.model.evaluate(obs, act)[0].mean().item()
-        assert "dagger_nll" in stats and 0.0 <= stats["dagger_agree"] <= 1.0 and after > before + 0.2
-    finally:
-        t.close()
-    assert Trainer(TrainConfig(n_envs=4, n_workers=2, steps_per_iter=30, eval_every=0), tmp_path / "p").expert is None

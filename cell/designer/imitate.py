@@ -1,0 +1,135 @@
+"""DAgger: the learned designer imitates the scripted one on the states it reaches itself.
+
+A departure from the paper (docs/decisions.md). Under the arm's constraints the scripted
+designer on the policy's own action grid beats every fine-tuned policy on the headline, most
+on the widest gaps (bench/ceiling.py: 0.56 against 0.00-0.09 at 0.70-0.75 m): there the
+bridge needs piers standing in the valley, and PPO never finds them. Cloning the script's
+builds alone (demos.py) shows only states the script reaches; a policy that strays from them
+is never told how to get back. DAgger (Ross et al., 2011) asks the expert at the states the
+learner visits:
+
+    round i: roll out a mixture (each step the expert's move with probability beta_i = decay^i,
+             the learner's argmax otherwise) on fresh tasks; label every visited state with the
+             expert's move (scripted.Expert); add the pairs to the data set; fit the policy to
+             all of it by behaviour cloning.
+
+The expert's move is in the policy's bins; a state whose bridge stands is labelled with a
+no-op (a build is over once it stands), one where the script has nothing to do is left out.
+Only the action heads learn; the value head is left as it was (a later `cell train --init`
+fits it again).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..sim_twin.world import scene_from_state
+from .env import HORIZON, encode
+
+NOOP = (0, 0, 0, 0)
+
+
+@dataclass
+class ImitateConfig:
+    rounds: int = 6
+    episodes: int = 256              # per round
+    beta0: float = 0.5               # the expert's share of the moves in round 0 ...
+    decay: float = 0.5               # ... times this each round
+    epochs: int = 4                  # passes over the whole data set per round
+    batch: int = 256
+    lr: float = 2.5e-4
+    seed: int = 0
+
+
+class Imitation:
+    """The data set and the fitting; `round(venv, cfg_tasks)` does one DAgger round."""
+
+    def __init__(self, model, expert, cfg: ImitateConfig, base_obs=None, base_act=None):
+        self.model, self.expert, self.cfg = model, expert, cfg
+        self.obs = [] if base_obs is None else list(np.asarray(base_obs, np.float32))
+        self.act = [] if base_act is None else [tuple(int(x) for x in a) for a in base_act]
+        self.n_base = len(self.act)
+        self.rng = np.random.default_rng([cfg.seed, 23])
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
+        self.round_no = 0
+
+    def label(self, state, succeeded: bool):
+        if succeeded:
+            return NOOP
+        p = self.expert.label(scene_from_state(np.asarray(state, np.float64))[0])
+        return None if p is None else encode(p.index, p.y, p.z, p.theta)
+
+    def collect(self, venv, episodes: int, beta: float) -> dict:
+        """Mixture roll-outs on fresh tasks; every visited state up to (and including) the first
+        one that stands gets the expert's label. -> counts and the learner's own success."""
+        new, agree, stood, runs = 0, 0, [], 0
+        while runs < episodes:
+            obs, states, ns, _ = venv.reset()
+            E = len(ns)
+            done = np.zeros(E, bool)
+            for _ in range(HORIZON):
+                with torch.no_grad():
+                    a, _, _ = self.model.act(torch.as_tensor(obs), deterministic=True)
+                acts = a.numpy().copy()
+                for e in range(E):
+                    if done[e]:
+                        acts[e] = NOOP
+                        continue
+                    lab = self.label(states[e], False)
+                    if lab is None:
+                        continue
+                    self.obs.append(np.asarray(obs[e], np.float32))
+                    self.act.append(lab)
+                    new += 1
+                    agree += tuple(int(x) for x in acts[e]) == lab
+                    if self.rng.random() < beta:
+                        acts[e] = lab
+                obs, _, _, infos, states = venv.step(acts)
+                for e, info in enumerate(infos):
+                    if info["success"] and not done[e]:
+                        done[e] = True
+                        self.obs.append(np.asarray(obs[e], np.float32))   # it stands: nothing more to do
+                        self.act.append(NOOP)
+                        new += 1
+            stood += [bool(d) for d in done[:episodes - runs]]
+            runs += E
+        return dict(labels=new, agree=agree / max(new, 1), mixture_success=float(np.mean(stood)))
+
+    def fit(self, epochs: int) -> float:
+        """Behaviour cloning over the whole data set; -> the last epoch's mean NLL."""
+        obs = torch.as_tensor(np.stack(self.obs))
+        act = torch.as_tensor(np.array(self.act, np.int64))
+        n, b = len(act), self.cfg.batch
+        params = list(self.model.parameters())
+        nll = float("nan")
+        for _ in range(epochs):
+            perm = torch.as_tensor(self.rng.permutation(n))
+            losses = []
+            for i in range(0, n, b):
+                j = perm[i:i + b]
+                logp, _, _ = self.model.evaluate(obs[j], act[j])
+                loss = -logp.mean()
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, 0.5)
+                self.opt.step()
+                losses.append(loss.item())
+            nll = float(np.mean(losses))
+        return nll
+
+    def round(self, venv) -> dict:
+        cfg, t0 = self.cfg, time.perf_counter()
+        beta = cfg.beta0 * cfg.decay ** self.round_no
+        self.model.eval()
+        got = self.collect(venv, cfg.episodes, beta)
+        t1 = time.perf_counter()
+        self.model.train()
+        nll = self.fit(cfg.epochs)
+        self.model.eval()
+        self.round_no += 1
+        return dict(round=self.round_no, beta=beta, **got, pairs=len(self.act), nll=nll,
+                    collect_s=t1 - t0, fit_s=time.perf_counter() - t1)
