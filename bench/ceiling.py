@@ -68,8 +68,13 @@ def clone_errors(model, tasks: int = 150, seed: int = 77) -> dict:
     act, want = act.numpy(), pool.actions
     same = act[:, 0] == want[:, 0]
     err = (act[same, 1] - want[same, 1]).astype(int)
-    return dict(pairs=len(want), id_accuracy=float(same.mean()), y_exact=float(np.mean(err == 0)),
-                y_within_1=float(np.mean(np.abs(err) <= 1)), y_errors=err)
+    out = dict(pairs=len(want), id_accuracy=float(same.mean()), y_exact=float(np.mean(err == 0)),
+               y_within_1=float(np.mean(np.abs(err) <= 1)), y_errors=err)
+    standing = want[same, 3] == N_BINS - 1             # piers stand (theta = pi / 2), decks lie
+    for role, sel in (("piers", standing), ("decks", ~standing)):
+        out[role] = dict(pairs=int(sel.sum()), y_exact=float(np.mean(err[sel] == 0)),
+                         y_within_1=float(np.mean(np.abs(err[sel]) <= 1)))
+    return out
 
 
 def main(argv=None) -> int:
@@ -127,7 +132,9 @@ def main(argv=None) -> int:
     for name, r in table.items():
         print(f"{name:52s} {r['success_rate']:6.2f}" + "".join(f" {r['by_gap'][b]['success_rate']:9.2f}" for b in bands))
     print(f"the policy's argmax on {clone['pairs']} scripted states: ID {clone['id_accuracy']:.2f}, "
-          f"y bin exact {clone['y_exact']:.2f}, within one bin {clone['y_within_1']:.2f}")
+          f"y bin exact {clone['y_exact']:.2f}, within one bin {clone['y_within_1']:.2f} (piers "
+          f"{clone['piers']['y_exact']:.2f} / {clone['piers']['y_within_1']:.2f}, decks "
+          f"{clone['decks']['y_exact']:.2f} / {clone['decks']['y_within_1']:.2f})")
     if a.json:
         print(json.dumps(dict(tasks=a.tasks, seed=a.seed, policy=a.policy,
                               clone={k: v for k, v in clone.items() if k != "y_errors"},

@@ -1,5 +1,5 @@
 """The designer as the cell uses it: a loaded policy that turns a `Scene` into the next
-instruction, and a dry-run loop that carries instructions out by teleport in the twin."""
+instruction, and a dry-run loop that carries instructions out in the twin without the arm."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,6 +18,7 @@ class Step:
     action: tuple
     placement: Placement | None       # None: the designer chose the no-op
     success: bool
+    refused: str | None = None        # the low level's reason when the block did not move
 
 
 class Designer:
@@ -36,13 +37,14 @@ class Designer:
 
 
 def dry_run(designer: Designer, env, scene: Scene, stop_on_success: bool = True) -> list:
-    """Design a bridge for `scene` with teleport steps in `env` (a DesignEnv); returns the steps."""
+    """Design a bridge for `scene` with the steps of `env` (a DesignEnv: teleport, or clearance,
+    where a target in another body is repaired or refused); returns the steps."""
     env.reset(scene=scene)
     steps = []
     for t in range(HORIZON):
         a = designer.action(env.scene())
         _, _, _, info = env.step(a)
-        steps.append(Step(t, a, decode(a), info["success"]))
+        steps.append(Step(t, a, decode(a), info["success"], info.get("plan_failed")))
         if stop_on_success and info["success"]:
             break
     return steps

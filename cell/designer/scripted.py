@@ -338,33 +338,27 @@ class ClosedLoop:
 
 class Expert:
     """The scripted designer asked about any state, for labelling the learned designer's own
-    states (DAgger-style, demos.py). The layout depends on the blocks' lengths and the cliffs
-    only, never on where the blocks lie, so it is computed once per task; the move from a
-    state is the first planned placement whose block is not in place, unless something in
-    place rests on it (the script would give up there). `label(scene)` -> Placement or None."""
+    states (DAgger-style, imitate.py and `cell train --dagger`): the closed loop's next move
+    from the scene as it is, with no memory of earlier tries. The layout depends on the
+    blocks' lengths and the cliffs only, never on where the blocks lie, so each task's loop is
+    made once. `label(scene)` -> Placement, or None (nothing to do, or the script would give
+    up: something in place rests on a block out of place)."""
 
     def __init__(self, joint_gap: float | None = None, cache: int = 4096):
-        self.gap, self.cache, self.plans = joint_gap, cache, {}
+        self.gap, self.cache, self.loops = joint_gap, cache, {}
 
-    def plan(self, scene: Scene) -> list:
+    def loop(self, scene: Scene) -> "ClosedLoop":
         key = (tuple(round(f, 5) for f in scene.faces), tuple(round(b.length, 5) for b in scene.blocks))
-        if key not in self.plans:
-            if len(self.plans) >= self.cache:
-                self.plans.pop(next(iter(self.plans)))
-            self.plans[key] = plan(scene, self.gap)
-        return self.plans[key]
+        if key not in self.loops:
+            if len(self.loops) >= self.cache:
+                self.loops.pop(next(iter(self.loops)))
+            self.loops[key] = ClosedLoop(scene, self.gap)
+        loop = self.loops[key]
+        loop.issued, loop.attempts, loop.stopped = [None] * len(loop.plan), [0] * len(loop.plan), False
+        return loop
 
     def label(self, scene: Scene):
-        pl = self.plan(scene)
-        lengths = [b.length for b in scene.blocks]
-        placed = [in_place(scene.blocks[p.index], p) for p in pl]
-        for k, p in enumerate(pl):
-            if placed[k]:
-                continue
-            if any(placed[j] and _rests_on(pl[j], p, lengths) for j in range(k + 1, len(pl))):
-                return None
-            return p
-        return None
+        return self.loop(scene).next(scene)[0]
 
 
 def _rests_on(upper: Placement, lower: Placement, lengths) -> bool:

@@ -248,4 +248,4 @@ def test_the_expert_names_the_first_planned_block_not_in_place_from_any_state(sc
     for p in plan:
         put(scene, p)
     assert ex.label(scene) is None           # nothing left to do
-    assert len(ex.plans) == 1                # one layout per task, whatever the blocks' poses
+    assert len(ex.loops) == 1                # one layout per task, whatever the blocks' poses
