@@ -11,7 +11,9 @@ The same headline tasks (7 blocks, gaps 0.55-0.75 m) for four designers:
   - scripted, 127 bins + clearance + the policy's y errors: each planned y bin moved by an
     error drawn from the policy's own (argmax y bin - scripted y bin) on held-out scripted
     states (the demonstration pool of other seeds): how precise a clone of the script must be;
-  - the policy, argmax, under the clearance low level (`cell eval --low-level clearance`).
+  - the policy, argmax, under the clearance low level (`cell eval --low-level clearance`);
+  - the script's piers, then the policy: the scripted plan's standing piers (snapped) first,
+    the policy's argmax from there on: what the policy makes of piers where they belong.
 The scripted designer on the bins is a yardstick for what a designer limited to the bins can
 reach here, not a bound: a learned one may find layouts the script does not.
 
@@ -122,6 +124,11 @@ def main(argv=None) -> int:
                     act, _, _ = model.act(torch.as_tensor(obs[None]), deterministic=True)
                 return tuple(int(x) for x in act[0])
             rows[f"policy {Path(a.policy).name}, clearance"] = [episode(env, s, argmax) for s in scenes]
+            out = []
+            for s in scenes:
+                piers = [on_grid(p, N_BINS) for p in scripted.plan(s) if p.theta > 1.0]
+                out.append(episode(env, s, lambda t, obs: piers[t] if t < len(piers) else argmax(t, obs)))
+            rows["script's piers, then the policy, clearance"] = out
         env.world.close()
     # success per 5 cm of gap, as `cell eval` reports it (evaluate.summarise)
     table = {name: summarise([(7, bool(k), g) for k, g in zip(ok, gaps)]) for name, ok in rows.items()}

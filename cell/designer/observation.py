@@ -33,10 +33,26 @@ def quat_mul(a, b):
                      aw * bw - ax * bx - ay * by - az * bz], -1)
 
 
+TIE_W = 0.02        # |w| this close to the largest: equivalent candidates (about 3 degrees of tilt)
+
+
 def canonical_quat(q) -> np.ndarray:
-    """Of the box's 8 symmetric equivalents of q, the one with the largest |w|, w >= 0."""
+    """Of the box's 8 symmetric equivalents of q, the one with the largest |w|, w >= 0.
+
+    An upright block has two equally good ones (roll +pi/2 and -pi/2: its long axis up or
+    down), and the reference's rule picks between them on the last digits of a settled pose, so
+    one standing pier read as either (a 3.14 rad jump in one token) from one settle to the
+    next; a policy that learned on one reading acted on the other as on a different state
+    (docs/status.md, #4, session 12). Near-ties go to the long axis pointing down (roll -pi/2,
+    the reading most piers had)."""
     cands = quat_mul(np.asarray(q, float)[None], BOX_SYMMETRIES)
-    c = cands[np.argmax(np.abs(cands[:, 3]))]
+    w = np.abs(cands[:, 3])
+    near = np.flatnonzero(w >= w.max() - TIE_W)
+    if len(near) > 1:
+        down = [-quat_to_matrix(cands[k])[2, 1] for k in near]     # minus world z of the long axis
+        c = cands[near[int(np.argmax(down))]]
+    else:
+        c = cands[near[0]]
     return c if c[3] >= 0 else -c
 
 

@@ -173,8 +173,21 @@ def test_standing_block_token(make_env):
     obs, _, _, info = env.step(action_at(0, 0.60, 0.11, math.pi / 2))
     t = obs[0]
     assert t[0] == pytest.approx(CLIFF_X, abs=0.01) and t[2] == pytest.approx(0.10, abs=0.005)
-    assert abs(t[3]) == pytest.approx(math.pi / 2, abs=0.05)       # canonical: roll +-90 deg
+    assert t[3] == pytest.approx(-math.pi / 2, abs=0.05)           # canonical: roll -90 deg
     assert t[13] == pytest.approx(0.10) and t[16] == 0.0
+
+
+@pytest.mark.parametrize("tilt", [-0.01, -1e-6, 0.0, 1e-6, 0.01])
+@pytest.mark.parametrize("stood", [math.pi / 2, -math.pi / 2])
+def test_an_upright_block_reads_the_same_however_it_settled(stood, tilt):
+    """Roll +90 and -90 degrees are the same upright block; the reading must not flip on the
+    last digits of a settle (it did: one pier read 3.14 rad apart from one settle to the next)."""
+    from cell.designer.observation import canonical_quat, euler_xyz
+    a = stood + tilt
+    r = euler_xyz(canonical_quat((math.sin(a / 2), 0.0, 0.0, math.cos(a / 2))))
+    assert r[0] == pytest.approx(-math.pi / 2, abs=0.02)
+    flat = euler_xyz(canonical_quat((math.sin(tilt / 2), 0.0, 0.0, math.cos(tilt / 2))))
+    assert flat[0] == pytest.approx(tilt, abs=1e-9)                 # a lying block keeps its roll
 
 
 # -- no-op, reward, horizon --------------------------------------------------------------------
