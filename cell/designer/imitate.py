@@ -1,9 +1,9 @@
 """DAgger: the learned designer imitates the scripted one on the states it reaches itself.
 
 A departure from the paper (docs/decisions.md). Under the arm's constraints the scripted
-designer on the policy's own action grid beats every fine-tuned policy on the headline, most
-on the widest gaps (bench/ceiling.py: 0.56 against 0.00-0.09 at 0.70-0.75 m): there the
-bridge needs piers standing in the valley, and PPO never finds them. Cloning the script's
+designer on the policy's own action grid beats the fine-tuned policies on the headline, most
+on the widest gaps (bench/ceiling.py): there the bridge needs piers standing in the valley,
+which PPO rarely finds. Cloning the script's
 builds alone (demos.py) shows only states the script reaches; a policy that strays from them
 is never told how to get back. DAgger (Ross et al., 2011) asks the expert at the states the
 learner visits:
@@ -45,15 +45,13 @@ class ImitateConfig:
 
 
 class Imitation:
-    """The data set and the fitting; `round(venv, cfg_tasks)` does one DAgger round."""
+    """The data set and the fitting; `round(venv)` does one DAgger round on venv's tasks."""
 
     def __init__(self, model, expert, cfg: ImitateConfig, base_obs=None, base_act=None):
         self.model, self.expert, self.cfg = model, expert, cfg
         self.obs = [] if base_obs is None else list(np.asarray(base_obs, np.float32))
         self.act = [] if base_act is None else [tuple(int(x) for x in a) for a in base_act]
-        self.n_base = len(self.act)
         self.rng = np.random.default_rng([cfg.seed, 23])
-        self.gen = torch.Generator().manual_seed(cfg.seed)
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
         self.round_no = 0
 
