@@ -188,11 +188,15 @@ class ClosedLoop:
         self.piers = [k for k, r in enumerate(self.roles) if r == "pier"]
         self.decks = [k for k, r in enumerate(self.roles) if r == "deck"]
         self.covers = [k for k, r in enumerate(self.roles) if r == "cover"]
-        self.issued = [None] * len(self.plan)     # the target each block was last sent to
-        self.attempts = [0] * len(self.plan)
+        self.forget()
         self.faces = scene.faces
         self.rays = skyline_ray_ys(*self.faces)
         self.lengths = [b.length for b in scene.blocks]
+
+    def forget(self):
+        """No memory of earlier tries: the loop as it starts a build."""
+        self.issued = [None] * len(self.plan)     # the target each block was last sent to
+        self.attempts = [0] * len(self.plan)
         self.stopped = False
 
     def _span(self, scene: Scene, k: int):
@@ -338,7 +342,7 @@ class ClosedLoop:
 
 class Expert:
     """The scripted designer asked about any state, for labelling the learned designer's own
-    states (DAgger-style, imitate.py and `cell train --dagger`): the closed loop's next move
+    states (DAgger-style, imitate.py): the closed loop's next move
     from the scene as it is, with no memory of earlier tries. The layout depends on the
     blocks' lengths and the cliffs only, never on where the blocks lie, so each task's loop is
     made once. `label(scene)` -> Placement, or None (nothing to do, or the script would give
@@ -354,7 +358,7 @@ class Expert:
                 self.loops.pop(next(iter(self.loops)))
             self.loops[key] = ClosedLoop(scene, self.gap)
         loop = self.loops[key]
-        loop.issued, loop.attempts, loop.stopped = [None] * len(loop.plan), [0] * len(loop.plan), False
+        loop.forget()
         return loop
 
     def label(self, scene: Scene):
