@@ -80,7 +80,7 @@ class DesignEnv:
                  release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0,
                  reach_penalty: float = 0.0):
         self.cfg = cfg or TaskConfig()
-        self.rng = np.random.default_rng(seed)
+        self.seed(seed)
         # "motion": every instruction must plan as an xArm7 pick-and-place first (a failed plan is
         # a no-op); the planned path is then collapsed to its end, as the reference trains.
         # "mixed": motion with probability `motion_prob` (the current success rate), else teleport.
@@ -112,6 +112,25 @@ class DesignEnv:
         self.n = 0
         self.restarted = False
 
+    def seed(self, seed: int):
+        """Tasks come from `rng`; the release pushes and the mixed schedule's coin from `push_rng`,
+        so how many placements an episode makes does not change the tasks that follow: every
+        policy meets the same task sequence from the same seed (paired comparisons)."""
+        self.rng = np.random.default_rng(seed)
+        self.push_rng = np.random.default_rng([seed, 2])
+        if getattr(self, "world", None) is not None:
+            self.world.rng = np.random.default_rng([seed, 1])
+
+    def rng_state(self) -> tuple:
+        return (self.rng.bit_generator.state, self.world.rng.bit_generator.state,
+                self.push_rng.bit_generator.state)
+
+    def set_rng_state(self, state: tuple):
+        """A state from before push_rng existed (two generators) leaves push_rng as it is."""
+        self.rng.bit_generator.state, self.world.rng.bit_generator.state = state[0], state[1]
+        if len(state) > 2:
+            self.push_rng.bit_generator.state = state[2]
+
     # -- episode -------------------------------------------------------------------------------
     def reset(self, state: np.ndarray | None = None, scene: Scene | None = None) -> np.ndarray:
         if not self.world.full:      # no solver history: a restored state replays exactly
@@ -133,7 +152,7 @@ class DesignEnv:
             pl = None
         substeps, oor, plan_failed = 0, False, None
         if pl is not None and self.planner is not None and (self.low_level == "motion" or
-                                                            self.rng.random() < self.motion_prob.get(self.n, 0.0)):
+                                                            self.push_rng.random() < self.motion_prob.get(self.n, 0.0)):
             plan = self.planner.plan(self.world.read_scene(), pl)
             if not plan.ok:                      # the reference's failed primitive: nothing moves
                 plan_failed = f"{plan.phase}:{plan.failure.name if plan.failure else '?'}"
@@ -151,7 +170,7 @@ class DesignEnv:
             if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
                 w.teleport(pl.index, pl.pos, pl.quat)
                 if self.release_sigma > 0:       # FACTS §7: a random push at the release
-                    f = self.rng.normal(0.0, self.release_sigma, 3)
+                    f = self.push_rng.normal(0.0, self.release_sigma, 3)
                     w.p.applyExternalForce(w.blocks[pl.index], -1, list(f), list(pl.pos), WORLD_FRAME)
                     w.step(1)
             else:  # out of reach: the block goes back to its own slot

@@ -85,6 +85,7 @@ class TrainConfig:
     # phase (-log pi(a_demo | s_demo), demo_bc_batch pairs per minibatch); 0 = none
     demo_bc_coef: float = 0.0
     demo_bc_batch: int = 256
+    init: str | None = None              # the policy folder the run started from (--init): the card's lineage
     seed: int = 0
     device: str = "cpu"
     threads: int = 0
@@ -457,6 +458,9 @@ class Trainer:
         self.aux.load_state_dict(s["aux"])
         self.opt_pi.load_state_dict(s["opt_pi"])
         self.opt_aux.load_state_dict(s["opt_aux"])
+        for opt in (self.opt_pi, self.opt_aux):   # the config's step, which a resume may change
+            for g in opt.param_groups:
+                g["lr"] = self.cfg.lr
         self.iter, self.env_steps, self.train_seconds = s["iter"], s["env_steps"], s["train_seconds"]
         self.best = s["best"]
         self.hard_ratio = {int(k): v for k, v in s["hard_ratio"].items()}
@@ -477,9 +481,11 @@ class Trainer:
 
 
 def _rng_states_ok(states, n_envs: int) -> bool:
-    """One (env, world) pair of numpy bit-generator states per env."""
+    """Per env the numpy bit-generator states of (tasks, world, pushes); (tasks, world) from a
+    checkpoint written before the pushes had their own generator."""
     return (isinstance(states, list) and len(states) == n_envs
-            and all(isinstance(x, tuple) and len(x) == 2 and all(isinstance(d, dict) for d in x) for x in states))
+            and all(isinstance(x, tuple) and len(x) in (2, 3) and all(isinstance(d, dict) for d in x)
+                    for x in states))
 
 
 def _gap(state) -> float:

@@ -596,8 +596,7 @@ def eval_task_state(i: int, seed: int = 0, cfg=None) -> np.ndarray:
     cfg = cfg or TaskConfig(n_choices=(HEADLINE["n_blocks"],), gap_range=HEADLINE["gap_range"])
     s = env_seeds(EVAL_SEED_BASE + seed, [i])[0]
     env = DesignEnv(cfg, FAST)
-    env.rng = np.random.default_rng(s)
-    env.world.rng = np.random.default_rng([s, 1])
+    env.seed(s)
     env.reset()
     state = env.get_state()
     env.world.close()

@@ -56,15 +56,14 @@ class EnvGroup:
 
     def seed(self, seeds):
         for env, s in zip(self.envs, seeds):
-            env.rng = np.random.default_rng(s)
-            env.world.rng = np.random.default_rng([s, 1])
+            env.seed(s)
         return [True] * len(self.envs)
 
     def rng(self, states):
         if states is None:
-            return [(e.rng.bit_generator.state, e.world.rng.bit_generator.state) for e in self.envs]
-        for env, (a, b) in zip(self.envs, states):
-            env.rng.bit_generator.state, env.world.rng.bit_generator.state = a, b
+            return [e.rng_state() for e in self.envs]
+        for env, st in zip(self.envs, states):
+            env.set_rng_state(st)
         return [True] * len(self.envs)
 
 

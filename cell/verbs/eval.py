@@ -82,6 +82,7 @@ def run(args) -> int:
             results += r["outcomes"]
             finals += r.get("final_states", [])
     out = summarise(results)
+    out["outcomes"] = [list(r) for r in results]   # (N, built, gap) per episode: bench/paired.py
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
                seed=args.seed, blocks=ns, repair=not args.strict_targets, actions="sampled" if args.sample else "argmax")
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else

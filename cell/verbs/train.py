@@ -59,6 +59,8 @@ def add_args(p):
     p.add_argument("--strict-targets", action="store_true",
                    help="clearance/motion: a target overlapping a neighbour is a no-op, as in the reference "
                         "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="Adam step size (default 2.5e-4, the reference's); on --resume, the step from here on")
     p.add_argument("--refusal-penalty", type=float, default=None, metavar="R",
                    help="subtracted from the reward of a step whose placement the low level refused (a "
                         "departure from the paper, default 0; the success reward is 0.1 per step; on "
@@ -113,7 +115,8 @@ def _config_from_args(args):
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
-    return TrainConfig(low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
+    extra = {} if args.lr is None else dict(lr=args.lr)
+    return TrainConfig(**extra, init=args.init, low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
                        refusal_penalty=args.refusal_penalty or 0.0, reach_penalty=args.reach_penalty or 0.0,
                        gap_range=(args.gap_min, args.gap_max) if args.gap_min is not None else None,
                        hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,
@@ -137,6 +140,8 @@ def _check_demos(args):
     if args.gap_min is not None and not (math.isfinite(args.gap_min) and math.isfinite(args.gap_max)
                                          and 0 < args.gap_min <= args.gap_max):
         raise UsageError(f"--gap-min/--gap-max: need 0 < min <= max (metres), got {args.gap_min}, {args.gap_max}")
+    if args.lr is not None and not (math.isfinite(args.lr) and 0 < args.lr < 1):
+        raise UsageError(f"--lr: a step size in (0, 1), got {args.lr}")
     for flag in ("refusal_penalty", "reach_penalty"):
         v = getattr(args, flag)
         if v is not None and not (math.isfinite(v) and v >= 0):
@@ -159,7 +164,8 @@ def _check_runtime(args):
 
 # options that may change on --resume what a run learns from there on: (argument, TrainConfig field)
 RESUME_OVERRIDES = (("demo_resets", "demo_rate"), ("demo_bc", "demo_bc_coef"), ("demo_tasks", "demo_tasks"),
-                    ("refusal_penalty", "refusal_penalty"), ("reach_penalty", "reach_penalty"))
+                    ("refusal_penalty", "refusal_penalty"), ("reach_penalty", "reach_penalty"),
+                    ("lr", "lr"))
 
 
 def _resolve_resume(name) -> Path:
@@ -230,7 +236,6 @@ def run(args) -> int:
     trainer.open_envs(args.backend, args.address)
     if args.resume:
         trainer.load_checkpoint(ck)
-    (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     log = ScalarLog(run_dir)
     chunk = dict(start_steps=trainer.env_steps, start=time.strftime("%Y-%m-%dT%H:%M:%S"))
     if cfg.demo_rate or cfg.demo_bc_coef:
@@ -239,12 +244,18 @@ def run(args) -> int:
         chunk.update(refusal_penalty=cfg.refusal_penalty, reach_penalty=cfg.reach_penalty)
     if cfg.gap_range:
         chunk.update(gap_range=list(cfg.gap_range))
+    if cfg.lr != TrainConfig.lr:
+        chunk.update(lr=cfg.lr)
     card_chunks = []
     if export and (export / "policy.json").exists():
         try:
-            card_chunks = read_card(export).get("training", {}).get("chunks", [])
+            card = read_card(export)
         except UsageError:
-            card_chunks = []
+            card = {}
+        card_chunks = card.get("training", {}).get("chunks", [])
+        if cfg.init is None:   # a checkpoint from before the config kept it: the card still does
+            cfg.init = card.get("init")
+    (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     t0 = last_ck = time.time()
     start_steps, first_iter = trainer.env_steps, trainer.iter
 
@@ -258,7 +269,7 @@ def run(args) -> int:
         save_policy(export, trainer.model, dict(
             name=export.name, low_level=cfg.low_level,
             recordings=trainer.recorded.files if trainer.recorded else [],
-            init=args.init,
+            init=cfg.init,
             training=dict(env_steps=trainer.env_steps, hours=round(trainer.train_seconds / 3600, 3),
                           iterations=trainer.iter, run=str(run_dir.name), config=asdict(cfg),
                           chunks=card_chunks + [this_chunk()]),

@@ -391,3 +391,24 @@ def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
             y1 = w.p.getBasePositionAndOrientation(w.blocks[1])[0][1]
             assert y1 - y0 >= 0.05 - HELD_TOL - 1e-3, (repair, shift, y1 - y0)
         env.world.close()
+
+
+def test_the_next_task_does_not_depend_on_how_many_blocks_were_pushed_at_release():
+    """Evaluation compares policies on the same task sequence: the release pushes draw from
+    their own generator, so an episode of placements and one of no-ops leave the same next task."""
+    def next_task(moves):
+        env = DesignEnv(TaskConfig(n_choices=(7,)), FAST, seed=3, release_sigma=10.0)
+        env.reset()
+        lo, hi = env.faces()
+        push = env.push_rng.bit_generator.state["state"]["state"]
+        for _ in range(moves):
+            env.step(encode(6, (lo + hi) / 2, 0.28, 0.0))
+        pushed = env.push_rng.bit_generator.state["state"]["state"] != push
+        env.reset()
+        state = env.get_state()
+        env.world.close()
+        return pushed, state
+    pushed, placed = next_task(3)
+    untouched, idle = next_task(0)
+    assert pushed and not untouched                 # the placements did draw pushes
+    assert np.array_equal(placed, idle)

@@ -1,4 +1,5 @@
 """Evaluation: the paper's argmax protocol, and seeded sampling that reproduces."""
+import pytest
 import torch
 
 from cell.designer.evaluate import run_episodes
@@ -46,3 +47,29 @@ def test_the_report_groups_success_by_gap_width():
         r = run_episodes(model, venv, TaskConfig(n_choices=(7,), gap_range=(0.70, 0.72)), 2, seed=1)
     assert all(0.70 <= gap <= 0.72 for _, _, gap in r["outcomes"])   # the task's own gap
     assert sum(b["episodes"] for b in r["by_gap"].values()) == 2
+
+
+def test_two_policies_meet_the_same_tasks_and_the_reports_pair_up():
+    """Episode i of two evaluations with one seed is one task, whatever the policies did in
+    the episodes before (the release pushes draw from their own generator)."""
+    import sys
+    from pathlib import Path
+    from cell.designer.policy import ActorCritic
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from paired import compare
+    cfg = TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"])
+    policy, _ = load_policy(DEFAULT_POLICY)
+    torch.manual_seed(1)
+    untrained = ActorCritic()
+    reports = []
+    with VecEnv(2, 1, low_level="clearance", release_sigma=10.0) as venv:
+        for model in (policy, untrained):
+            reports.append(run_episodes(model, venv, cfg, 6, seed=2))
+    gaps = [[o[2] for o in r["outcomes"]] for r in reports]
+    assert gaps[0] == gaps[1] and len(set(gaps[0])) == 6
+    out = compare(*reports)
+    assert out["both"] + out["only_a"] == sum(o[1] for o in reports[0]["outcomes"])
+    assert out["episodes"] == 6 and out["both"] + out["only_a"] + out["only_b"] + out["neither"] == 6
+    shuffled = dict(reports[1], outcomes=reports[1]["outcomes"][::-1])
+    with pytest.raises(ValueError, match="same task"):
+        compare(reports[0], shuffled)

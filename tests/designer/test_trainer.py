@@ -1,5 +1,6 @@
 """The PPG trainer: resume reproduces the next iteration exactly; policy folders are checked."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -230,6 +231,13 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     assert main(["train", "--resume", str(run), "--reach-penalty", "0.02", "--steps", "270", "--quiet"]) == 0
     third = json.loads((run / "config.json").read_text())
     assert third["reach_penalty"] == 0.02 and third["refusal_penalty"] == 0.0 and third["repair"] is True
+    # so may the step size, and the optimisers take it (their saved state holds the old one)
+    assert third["lr"] == 2.5e-4
+    assert main(["train", "--resume", str(run), "--lr", "1e-4", "--steps", "270", "--quiet"]) == 0
+    assert json.loads((run / "config.json").read_text())["lr"] == 1e-4
+    t = Trainer(TrainConfig(**json.loads((run / "config.json").read_text())), tmp_path / "lr")
+    t.load_checkpoint(run / "checkpoint")
+    assert {g["lr"] for o in (t.opt_pi, t.opt_aux) for g in o.param_groups} == {1e-4}
     # a checkpoint written before target repair existed resumes as it trained: without it
     ck = run / "checkpoint" / "trainer.pt"
     saved = torch.load(ck, weights_only=False)
@@ -254,6 +262,7 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     assert main(["train", "--resume", str(run), "--reach-penalty", "-0.1", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "z"), "--refusal-penalty", "nan", "--quiet"]) == 2
     assert main(["train", "--run", str(tmp_path / "w"), "--gap-min", "0.7", "--quiet"]) == 2
+    assert main(["train", "--resume", str(run), "--lr", "0", "--quiet"]) == 2
     assert main(["train", "--resume", str(run), "--gap-min", "0.8", "--gap-max", "0.7", "--quiet"]) == 2
     # a run on the paper's 64 bins does not resume on our 127 (its export fine-tunes with --init)
     saved = torch.load(ck, weights_only=False)
@@ -261,5 +270,35 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     torch.save(saved, ck)
     assert main(["train", "--resume", str(run), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 8 and all(line.startswith("cell: error: --") for line in err)
+    assert len(err) == 9 and all(line.startswith("cell: error: --") for line in err)
     assert "64 pose bins" in err[-1] and "--init" in err[-1]
+
+
+def test_the_card_names_the_policy_a_run_started_from_through_every_resume(tmp_path):
+    start = tmp_path / "start"
+    save_policy(start, ActorCritic(PolicyConfig()), dict(name="start", low_level="teleport"))
+    run, export = tmp_path / "r", tmp_path / "e"
+    common = ["--envs", "4", "--workers", "2", "--steps-per-iter", "30", "--minibatch", "60",
+              "--blocks-choices", "3", "--eval-every", "1", "--eval-episodes", "1", "--quiet"]
+    assert main(["train", "--run", str(run), "--init", str(start), "--export", str(export),
+                 "--steps", "120", *common]) == 0
+    assert json.loads((export / CARD).read_text())["init"] == str(start)
+    ck = run / "checkpoint" / "trainer.pt"
+    assert torch.load(ck, weights_only=False)["cfg"]["init"] == str(start)
+    # one iteration: the checkpoint holds the exported weights, and bench/checkpoint_policy.py
+    # turns it into the same policy
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from checkpoint_policy import export as checkpoint_policy
+    card = checkpoint_policy(ck, tmp_path / "from-ck")
+    assert card["training"]["iterations"] == 1 and card["training"]["run"] == "r" and card["init"] == str(start)
+    mine, _ = load_policy(tmp_path / "from-ck")
+    exported, _ = load_policy(export)
+    assert all(torch.equal(a, b) for a, b in zip(mine.state_dict().values(), exported.state_dict().values()))
+    # a checkpoint from before the config kept it: the export's card still names it
+    saved = torch.load(ck, weights_only=False)
+    del saved["cfg"]["init"]
+    torch.save(saved, ck)
+    assert main(["train", "--resume", str(run), "--export", str(export), "--steps", "240", "--quiet"]) == 0
+    assert json.loads((run / "config.json").read_text())["init"] == str(start)
+    assert json.loads((export / CARD).read_text())["init"] == str(start)

@@ -1,0 +1,54 @@
+"""A trainer checkpoint's weights as a policy folder, to evaluate iterations the in-run
+evaluation did not export (it exports only above its best, read on 64 noisy tasks).
+
+    .venv/bin/python bench/checkpoint_policy.py runs/RUN/checkpoint/trainer.pt OUT_FOLDER [--run RUN]
+
+The card names the run, the iteration and the checkpoint; `cell eval --policy OUT_FOLDER`.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def export(checkpoint: Path, out: Path, run: str | None = None) -> dict:
+    import torch
+    from cell.designer.policy import ActorCritic, InverseDynamics, PolicyConfig
+    from cell.designer.policy_file import save_policy
+    from cell.designer.ppg import TrainConfig
+    s = torch.load(checkpoint, weights_only=False, map_location="cpu")
+    cfg = {f.name: s["cfg"][f.name] for f in fields(TrainConfig) if f.name in s["cfg"]}
+    pcfg = PolicyConfig.from_dict(cfg["policy"])
+    model, aux = ActorCritic(pcfg), InverseDynamics(pcfg)
+    model.load_state_dict(s["model"])
+    aux.load_state_dict(s["aux"])
+    run = run or (checkpoint.parent.parent.name if checkpoint.parent.name == "checkpoint" else checkpoint.parent.name)
+    return save_policy(out, model.eval(), dict(
+        name=out.name, low_level=cfg.get("low_level"), recordings=[], init=cfg.get("init"),
+        training=dict(env_steps=s["env_steps"], hours=round(s["train_seconds"] / 3600, 3),
+                      iterations=s["iter"], run=run, config=cfg, checkpoint=str(checkpoint)),
+        evaluation=dict(during_training=None, protocol="a periodic checkpoint, not chosen by the in-run evaluation")),
+        aux=aux)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path, help="a trainer.pt (or its folder)")
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--run", help="the run's name for the card (default: the checkpoint's run folder)")
+    args = ap.parse_args(argv)
+    ck = args.checkpoint / "trainer.pt" if args.checkpoint.is_dir() else args.checkpoint
+    if not ck.is_file():
+        print(f"checkpoint_policy: {ck}: no such checkpoint", file=sys.stderr)
+        return 2
+    card = export(ck, args.out, args.run)
+    print(f"{args.out}: iteration {card['training']['iterations']}, {card['training']['env_steps']} env steps")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
