@@ -115,8 +115,7 @@ def _config_from_args(args):
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
-    extra = {} if args.lr is None else dict(lr=args.lr)
-    return TrainConfig(**extra, init=args.init, low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
+    return TrainConfig(lr=TrainConfig.lr if args.lr is None else args.lr, init=args.init, low_level=args.low_level, release_sigma=sigma, repair=not args.strict_targets,
                        refusal_penalty=args.refusal_penalty or 0.0, reach_penalty=args.reach_penalty or 0.0,
                        gap_range=(args.gap_min, args.gap_max) if args.gap_min is not None else None,
                        hard_only=args.gap_hard, recordings=args.from_recordings, mix=args.mix, total_steps=int(args.steps), n_envs=args.envs, n_workers=args.workers or 0,

@@ -49,14 +49,11 @@ def test_the_report_groups_success_by_gap_width():
     assert sum(b["episodes"] for b in r["by_gap"].values()) == 2
 
 
-def test_two_policies_meet_the_same_tasks_and_the_reports_pair_up():
+def test_two_policies_meet_the_same_tasks_and_the_reports_pair_up(bench_script):
     """Episode i of two evaluations with one seed is one task, whatever the policies did in
     the episodes before (the release pushes draw from their own generator)."""
-    import sys
-    from pathlib import Path
     from cell.designer.policy import ActorCritic
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-    from paired import compare
+    compare = bench_script("paired").compare
     cfg = TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"])
     policy, _ = load_policy(DEFAULT_POLICY)
     torch.manual_seed(1)

@@ -1,6 +1,5 @@
 """The PPG trainer: resume reproduces the next iteration exactly; policy folders are checked."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -274,7 +273,7 @@ def test_resume_may_change_how_the_learner_runs_not_what_it_learns(tmp_path, cap
     assert "64 pose bins" in err[-1] and "--init" in err[-1]
 
 
-def test_the_card_names_the_policy_a_run_started_from_through_every_resume(tmp_path):
+def test_the_card_names_the_policy_a_run_started_from_through_every_resume(tmp_path, bench_script):
     start = tmp_path / "start"
     save_policy(start, ActorCritic(PolicyConfig()), dict(name="start", low_level="teleport"))
     run, export = tmp_path / "r", tmp_path / "e"
@@ -287,9 +286,7 @@ def test_the_card_names_the_policy_a_run_started_from_through_every_resume(tmp_p
     assert torch.load(ck, weights_only=False)["cfg"]["init"] == str(start)
     # one iteration: the checkpoint holds the exported weights, and bench/checkpoint_policy.py
     # turns it into the same policy
-    import sys
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-    from checkpoint_policy import export as checkpoint_policy
+    checkpoint_policy = bench_script("checkpoint_policy").export
     card = checkpoint_policy(ck, tmp_path / "from-ck")
     assert card["training"]["iterations"] == 1 and card["training"]["run"] == "r" and card["init"] == str(start)
     mine, _ = load_policy(tmp_path / "from-ck")
