@@ -88,7 +88,9 @@ class DesignerService:
                                   f"searched afresh ({info.get('sims', 0)} simulations)")
             tag = f"search-k{self.search.k}" + ("+scripted" if self.search.scripted else "")
             return instruction_of(as_placement(a), scene, step, f"{tag} ({info.get('source')})")
-        return instruction_of(self.designer.propose(scene), scene, step, "policy")
+        # the controller lists the blocks whose moves were refused since the scene last changed
+        refused = {i for i, b in enumerate(scene.blocks) if b.id in set(scene.meta.get("refused", ()))}
+        return instruction_of(self.designer.propose(scene, refused), scene, step, "policy")
 
 
 class PlannerService:

@@ -140,6 +140,7 @@ class Controller:
         t0 = time.monotonic()
         try:
             self.wait_for_components()
+            refused: list[int] = []
             for step in range(self.max_steps + 1):   # step: the design step being carried out
                 rep.steps = step
                 self._enter(Stage.SCAN, step, t0)
@@ -147,6 +148,9 @@ class Controller:
                 scan = self._request(Stage.SCAN, "rpc/scan", None)
                 scene = scan.to_scene()
                 scene.meta["step"] = step
+                # blocks whose moves the planner or the twin refused since the last move: a
+                # refusal leaves the scene as it was, and the designer would repeat itself
+                scene.meta["refused"] = list(refused)
                 self.bus.publish(SCENE, SceneMsg.of(scene, stage="scan", source=scan.source))
                 rep.stages.append((Stage.SCAN.value, step, time.monotonic() - ts))
                 verdict = verify(scene)
@@ -178,6 +182,7 @@ class Controller:
                 rep.stages.append((Stage.PLAN.value, step, time.monotonic() - ts))
                 if not traj.ok:
                     rep.plan_failures += 1
+                    refused.append(ins.block_id)
                     self.bus.publish("log", LogMsg(level="warning", text=f"plan failed: {traj.failure}; "
                                                    f"asking the designer again", source="controller"))
                     continue
@@ -188,11 +193,13 @@ class Controller:
                 rep.stages.append((Stage.EXECUTE.value, step, time.monotonic() - ts))
                 if done.stage == "execute_failed":      # the twin reverted: a no-op step
                     rep.plan_failures += 1
+                    refused.append(ins.block_id)
                     self.bus.publish("log", LogMsg(level="warning", text=f"execution failed: {done.detail}; "
                                                    f"the twin reverted, asking the designer again",
                                                    source="controller"))
                     continue
                 rep.moves += 1
+                refused = []
                 self._enter(Stage.VERIFY, step, t0)
                 self._enter(Stage.NEXT, step, t0)
         except Fault as e:

@@ -12,6 +12,7 @@ import torch
 
 from ..tasks import TaskConfig
 from .env import HORIZON
+from .refusals import ON_REFUSAL, RefusalMemory, act_avoiding
 
 EVAL_SEED_BASE = 10 ** 6
 GAP_BAND = 0.05           # metres: the report's success by gap width
@@ -29,22 +30,36 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple:
 
 
 def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, keep_final: bool = False,
-                 sample: bool = False) -> dict:
+                 sample: bool = False, on_refusal: str = "repeat") -> dict:
     """Run `episodes` evaluation episodes on the vectorised envs with argmax actions (the
-    paper's protocol), or actions sampled from the policy (`sample`, seeded: reproducible)."""
+    paper's protocol), or actions sampled from the policy (`sample`, seeded: reproducible).
+    on_refusal="next-block": after a refused instruction the argmax avoids the refused blocks
+    until the scene changes, as the cell's designer does (refusals.py); "repeat" is the
+    paper's protocol. The report counts the refusals by phase and reason."""
+    if on_refusal not in ON_REFUSAL:
+        raise ValueError(f"on_refusal: one of {ON_REFUSAL}, got {on_refusal!r}")
     gen = torch.Generator().manual_seed(EVAL_SEED_BASE + seed) if sample else None
     venv.set_cfg(cfg)
     venv.seed(EVAL_SEED_BASE + seed)
-    results, finals = [], []
+    results, finals, refusals = [], [], {}
     while len(results) < episodes:
         obs, states, ns, _ = venv.reset()
         gaps = [gap_of_state(st) for st in states]
         succ = np.zeros(len(ns), bool)
+        memory = RefusalMemory(len(ns))
         for _ in range(HORIZON):
-            with torch.no_grad():
-                a, _, _ = model.act(torch.as_tensor(obs), deterministic=not sample, generator=gen)
-            obs, _, _, infos, states = venv.step(a.numpy())
+            if on_refusal == "next-block" and not sample and memory.any():
+                a = act_avoiding(model, obs, memory.refused)
+            else:
+                with torch.no_grad():
+                    a, _, _ = model.act(torch.as_tensor(obs), deterministic=not sample, generator=gen)
+            a = a.numpy()
+            obs, _, _, infos, states = venv.step(a)
             succ = np.array([i["success"] for i in infos])
+            for e, i in enumerate(infos):
+                memory.note(e, a[e, 0], bool(i.get("plan_failed")), bool(i.get("moved")))
+                if i.get("plan_failed") and len(results) + e < episodes:
+                    refusals[i["plan_failed"]] = refusals.get(i["plan_failed"], 0) + 1
         for e in range(len(ns)):
             if len(results) < episodes:
                 results.append((int(ns[e]), bool(succ[e]), gaps[e]))
@@ -52,6 +67,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
                     finals.append(states[e])
     out = summarise(results, finals if keep_final else None)
     out["outcomes"] = results
+    out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
     return out
 
 

@@ -28,6 +28,10 @@ def add_args(p):
                         "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
     p.add_argument("--sample", action="store_true",
                    help="sample actions from the policy (seeded) instead of the paper's argmax")
+    p.add_argument("--on-refusal", choices=["repeat", "next-block"], default="repeat",
+                   help="after the low level refuses an instruction: repeat (the paper's protocol: the argmax "
+                        "again, from the unchanged scene) or next-block (the policy's best choice among the "
+                        "blocks not refused since the scene last changed, as `cell build --search 1` does)")
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
@@ -59,7 +63,7 @@ def run(args) -> int:
         from ..designer.recorded import as_task, load_recordings
         recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from).tasks)
         ns = [0]
-    results, finals = [], []
+    results, finals, refusals = [], [], {}
     feasible = None
     if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
         from ..planner.service import PlanCheck
@@ -78,15 +82,20 @@ def run(args) -> int:
                                     budget_s=args.budget, keep_final=bool(args.png), feasible=feasible)
             else:
                 r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
-                                 sample=args.sample)
+                                 sample=args.sample, on_refusal=args.on_refusal)
+                for why, k in r["refusals"].items():
+                    refusals[why] = refusals.get(why, 0) + k
             results += r["outcomes"]
             finals += r.get("final_states", [])
     out = summarise(results)
     out["outcomes"] = [list(r) for r in results]   # (N, built, gap) per episode: bench/paired.py
+    if args.search == 1:     # the low level's refusals by phase and reason (every repeat counted)
+        out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
+        out["on_refusal"] = args.on_refusal
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
                seed=args.seed, blocks=ns, repair=not args.strict_targets, actions="sampled" if args.sample else "argmax")
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
-           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "") + ("-sampled" if args.sample else "")
+           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "") + ("-sampled" if args.sample else "") + ("-next-block" if args.on_refusal == "next-block" and args.search == 1 else "")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
     try:
         report.write_text(json.dumps(out, indent=1))
@@ -101,6 +110,8 @@ def run(args) -> int:
             print(f"  N={n}: {r['success_rate']:.3f} over {r['episodes']}")
         for band, r in out.get("by_gap", {}).items():
             print(f"  gap {band} m: {r['success_rate']:.3f} over {r['episodes']}")
+        if out.get("refusals"):
+            print("  refused: " + ", ".join(f"{why} {k}" for why, k in out["refusals"].items()))
         print(f"report: {report}")
     else:
         print(json.dumps(out))

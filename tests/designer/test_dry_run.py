@@ -12,7 +12,7 @@ class _Scripted:
     def __init__(self, actions):
         self.actions = list(actions)
 
-    def action(self, scene):
+    def action(self, scene, refused=()):
         return self.actions.pop(0) if self.actions else (0, 0, 0, 0)
 
 

@@ -1,0 +1,29 @@
+"""The cell's designer leaves aside the blocks whose moves were refused since the scene last
+changed (the controller lists them in the scene's meta): asked again from the same scene it
+proposes another block, not the refused instruction once more."""
+import numpy as np
+
+from cell.bus import Bus
+from cell.components import RPC_DESIGN, DesignerService
+from cell.messages import SceneMsg
+from cell.paths import DEFAULT_POLICY
+from cell.tasks import TaskConfig, sample_task
+
+
+def test_a_refused_block_is_not_proposed_again_from_the_same_scene():
+    a, b = Bus.pair()
+    try:
+        DesignerService(a, DEFAULT_POLICY)
+        scene = sample_task(np.random.default_rng(4), TaskConfig(n_choices=(7,)))
+        scene.meta["step"] = 3
+        first = b.request(RPC_DESIGN, SceneMsg.of(scene, stage="design"), timeout=30)
+        assert not first.done
+        scene.meta["refused"] = [first.block_id]
+        second = b.request(RPC_DESIGN, SceneMsg.of(scene, stage="design"), timeout=30)
+        assert second.done or second.block_id != first.block_id
+        scene.meta["refused"] = []                     # the scene changed: nothing set aside
+        again = b.request(RPC_DESIGN, SceneMsg.of(scene, stage="design"), timeout=30)
+        assert (again.block_id, again.y, again.z) == (first.block_id, first.y, first.z)
+    finally:
+        b.close()
+        a.close()
