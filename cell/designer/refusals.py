@@ -7,7 +7,7 @@ proposes the same instruction and repeats it until the step limit. On the headli
 move was refused since the scene last changed and takes the policy's best choice among
 the rest: its ID argmax over the remaining blocks and the no-op, then the pose argmax for
 that block. With nothing refused this is exactly the policy's argmax action. It saves the
-repeated planning (536 refusals on those 128 tasks, 79 with it) more than it builds bridges:
+repeated planning (536 refusals on those 128 tasks, 73 with it) more than it builds bridges:
 97 of 128 built against 96; most of the loops were on tasks the policy does not solve anyway.
 
 `cell eval --on-refusal repeat` keeps the paper's protocol (the refused argmax, again).
