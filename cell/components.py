@@ -89,7 +89,8 @@ class DesignerService:
             tag = f"search-k{self.search.k}" + ("+scripted" if self.search.scripted else "")
             return instruction_of(as_placement(a), scene, step, f"{tag} ({info.get('source')})")
         # the controller lists the blocks whose moves were refused since the scene last changed
-        refused = {i for i, b in enumerate(scene.blocks) if b.id in set(scene.meta.get("refused", ()))}
+        refused_ids = set(scene.meta.get("refused", ()))
+        refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
         return instruction_of(self.designer.propose(scene, refused), scene, step, "policy")
 
 

@@ -51,7 +51,3 @@ class RefusalMemory:
             self.refused[e].add(int(action_id))
         elif moved:
             self.refused[e].clear()
-
-    def reset(self, e: int | None = None):
-        for k in ([e] if e is not None else range(len(self.refused))):
-            self.refused[k].clear()

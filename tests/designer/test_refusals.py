@@ -54,5 +54,5 @@ def test_memory_forgets_refusals_when_the_scene_changes_but_not_on_a_no_op():
     assert mem.refused == [{3, 5}, {2}]
     mem.note(0, 4, refused=False, moved=True)
     assert mem.refused == [set(), {2}] and mem.any()
-    mem.reset()
+    mem.note(1, 6, refused=False, moved=True)
     assert not mem.any()
