@@ -1,10 +1,13 @@
 """The cell's designer leaves aside the blocks whose moves were refused since the scene last
 changed (the controller lists them in the scene's meta): asked again from the same scene it
 proposes another block, not the refused instruction once more."""
+import time
+
 import numpy as np
 
 from cell.bus import Bus
 from cell.components import RPC_DESIGN, DesignerService
+from cell.errors import Fault
 from cell.messages import SceneMsg
 from cell.paths import DEFAULT_POLICY
 from cell.tasks import TaskConfig, sample_task
@@ -16,7 +19,15 @@ def test_a_refused_block_is_not_proposed_again_from_the_same_scene():
         DesignerService(a, DEFAULT_POLICY)
         scene = sample_task(np.random.default_rng(4), TaskConfig(n_choices=(7,)))
         scene.meta["step"] = 3
-        first = b.request(RPC_DESIGN, SceneMsg.of(scene, stage="design"), timeout=30)
+        end = time.monotonic() + 10.0
+        while True:        # the queryable's declaration reaches the other session asynchronously
+            try:
+                first = b.request(RPC_DESIGN, SceneMsg.of(scene, stage="design"), timeout=30)
+                break
+            except Fault as e:
+                if "no component" not in str(e) or time.monotonic() > end:
+                    raise
+                time.sleep(0.05)
         assert not first.done
         scene.meta["refused"] = [first.block_id]
         second = b.request(RPC_DESIGN, SceneMsg.of(scene, stage="design"), timeout=30)
