@@ -16,18 +16,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def export(checkpoint: Path, out: Path, run: str | None = None) -> dict:
-    import torch
-    from cell.designer.policy import ActorCritic, InverseDynamics, PolicyConfig
-    from cell.designer.policy_file import save_policy
+    from cell.designer.policy import InverseDynamics, PolicyConfig
+    from cell.designer.policy_file import policy_from_checkpoint, save_policy
     from cell.designer.ppg import TrainConfig
-    s = torch.load(checkpoint, weights_only=False, map_location="cpu")
+    model, s = policy_from_checkpoint(checkpoint)
     cfg = {f.name: s["cfg"][f.name] for f in fields(TrainConfig) if f.name in s["cfg"]}
-    pcfg = PolicyConfig.from_dict(cfg["policy"])
-    model, aux = ActorCritic(pcfg), InverseDynamics(pcfg)
-    model.load_state_dict(s["model"])
+    aux = InverseDynamics(PolicyConfig.from_dict(cfg["policy"]))
     aux.load_state_dict(s["aux"])
     run = run or (checkpoint.parent.parent.name if checkpoint.parent.name == "checkpoint" else checkpoint.parent.name)
-    return save_policy(out, model.eval(), dict(
+    return save_policy(out, model, dict(
         name=out.name, low_level=cfg.get("low_level"), recordings=[], init=cfg.get("init"),
         training=dict(env_steps=s["env_steps"], hours=round(s["train_seconds"] / 3600, 3),
                       iterations=s["iter"], run=run, config=cfg, checkpoint=str(checkpoint)),
