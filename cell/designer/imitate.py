@@ -30,6 +30,7 @@ from ..sim_twin.world import scene_from_state
 from .env import HORIZON, encode
 
 NOOP = (0, 0, 0, 0)
+TASK_SEED_BASE = 3 * 10 ** 6     # the best-of teacher's task streams: apart from training's and evaluation's
 
 
 @dataclass
@@ -42,6 +43,7 @@ class ImitateConfig:
     batch: int = 256
     lr: float = 2.5e-4
     seed: int = 0
+    kl_coef: float = 0.0             # KL(starting policy || policy) on the anchor states, per batch
 
 
 class Imitation:
@@ -52,6 +54,11 @@ class Imitation:
         self.obs = [] if base_obs is None else list(np.asarray(base_obs, np.float32))
         self.act = [] if base_act is None else [tuple(int(x) for x in a) for a in base_act]
         self.rng = np.random.default_rng([cfg.seed, 23])
+        self.anchor = []                # states where the policy should keep acting as it started
+        self.ref = None
+        if cfg.kl_coef > 0:
+            import copy
+            self.ref = copy.deepcopy(model).eval()
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
         self.round_no = 0
 
@@ -99,8 +106,11 @@ class Imitation:
 
     def fit(self, epochs: int) -> float:
         """Behaviour cloning over the whole data set; -> the last epoch's mean NLL."""
+        if not self.obs:
+            return float("nan")
         obs = torch.as_tensor(np.stack(self.obs))
         act = torch.as_tensor(np.array(self.act, np.int64))
+        anchor = torch.as_tensor(np.stack(self.anchor)) if self.ref is not None and self.anchor else None
         n, b = len(act), self.cfg.batch
         params = list(self.model.parameters())
         nll = float("nan")
@@ -111,6 +121,8 @@ class Imitation:
                 j = perm[i:i + b]
                 logp, _, _ = self.model.evaluate(obs[j], act[j])
                 loss = -logp.mean()
+                if anchor is not None:
+                    loss = loss + self.cfg.kl_coef * self.kl(anchor[torch.as_tensor(self.rng.integers(0, len(anchor), b))])
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, 0.5)
@@ -119,11 +131,29 @@ class Imitation:
             nll = float(np.mean(losses))
         return nll
 
+    def kl(self, obs) -> torch.Tensor:
+        """Mean KL(starting policy || policy) of the whole action: the ID's, plus each token's
+        pose KL weighted by the starting policy's probability of choosing that token."""
+        with torch.no_grad():
+            ref = self.ref.dist(obs)
+            p_id = ref.id_logp.exp()
+        new = self.model.dist(obs)
+        kl_id = (p_id * (ref.id_logp - new.id_logp)).sum(-1)
+        kl_pose = (ref.pose_logp.exp() * (ref.pose_logp - new.pose_logp)).sum(-1).sum(-1)     # (B, T)
+        return (kl_id + (p_id[:, 1:] * kl_pose).sum(-1)).mean()
+
     def round(self, venv) -> dict:
         cfg, t0 = self.cfg, time.perf_counter()
         beta = cfg.beta0 * cfg.decay ** self.round_no
         self.model.eval()
-        got = self.collect(venv, cfg.episodes, beta)
+        if hasattr(self.expert, "collect"):        # a teacher of whole roll-outs (selfimit.BestOf)
+            obs, act, anchor, got = self.expert.collect(self.model, venv, cfg.episodes, self.round_no,
+                                                        TASK_SEED_BASE + 1000 * cfg.seed + self.round_no)
+            self.obs += obs
+            self.act += act
+            self.anchor += anchor
+        else:
+            got = self.collect(venv, cfg.episodes, beta)
         t1 = time.perf_counter()
         self.model.train()
         nll = self.fit(cfg.epochs)

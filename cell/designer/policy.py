@@ -251,18 +251,20 @@ class ActorCritic(nn.Module):
         feats, valid = self(obs)
         return self._value(feats, valid)
 
-    def act(self, obs, deterministic: bool = False, generator: torch.Generator | None = None):
-        """-> actions LongTensor (B, 4), logp (B,), value (B,); sampled, or argmax if
-        deterministic (ID argmax, then pose argmax on that token)."""
+    def act(self, obs, deterministic: bool = False, generator: torch.Generator | None = None,
+            temperature: float = 1.0):
+        """-> actions LongTensor (B, 4), logp (B,), value (B,); sampled (from softmax(logits /
+        temperature); logp is the untempered policy's), or argmax if deterministic (ID argmax,
+        then pose argmax on that token)."""
         # no_grad rather than inference_mode: outputs end up in rollout buffers and PPO
         # ratios, where inference tensors would raise once autograd touches them; the
         # speed difference at this size is within noise.
         with torch.no_grad():
             feats, valid = self(obs)
             id_logits = self._id_logits(feats, valid)
-            cls = id_logits.argmax(-1) if deterministic else _gumbel_argmax(id_logits, generator)
+            cls = id_logits.argmax(-1) if deterministic else _gumbel_argmax(id_logits / temperature, generator)
             pose_logits, moves = self._chosen_pose_logits(feats, cls)
-            bins = pose_logits.argmax(-1) if deterministic else _gumbel_argmax(pose_logits, generator)
+            bins = pose_logits.argmax(-1) if deterministic else _gumbel_argmax(pose_logits / temperature, generator)
             logp = F.log_softmax(id_logits, -1).gather(1, cls[:, None]).squeeze(1)
             pose_lp = F.log_softmax(pose_logits, -1).gather(2, bins[..., None]).squeeze(-1).sum(-1)
             logp = logp + pose_lp * moves
