@@ -59,7 +59,7 @@ def add_args(p):
 def _check(args):
     for name in ("rounds", "episodes", "epochs", "envs", "samples", "min_wins"):
         if getattr(args, name) < 1:
-            raise UsageError(f"--{name}: a positive count, got {getattr(args, name)}")
+            raise UsageError(f"--{name.replace('_', '-')}: a positive count, got {getattr(args, name)}")
     if args.demo_tasks is None:
         args.demo_tasks = 3000 if args.teacher == "scripted" else 0
     if not (math.isfinite(args.kl) and args.kl >= 0):
