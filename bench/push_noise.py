@@ -1,6 +1,7 @@
 """How much of a task's outcome is the release push: one policy, the same tasks, other pushes.
 
-`cell eval` draws the release pushes (10 N, FACTS §7) from a generator of their own, seeded with
+`cell eval` (16 envs: env k meets the tasks of stream k, so the env count is part of the task set)
+draws the release pushes (10 N, FACTS §7) from a generator of their own, seeded with
 the task stream (DesignEnv.push_rng). Here the task stream stays that of `--seed` and the push
 generator is re-seeded per draw, so each task is met `--draws` times by the same argmax policy
 with different pushes only. Prints the success rate of each draw and how many tasks stood in
@@ -29,7 +30,7 @@ from cell.tasks import HEADLINE, TaskConfig             # noqa: E402
 
 def draw(model, venv, episodes: int, seed: int, push_seed: int | None) -> list:
     """Argmax outcomes on the tasks of `seed`; push_seed None keeps `cell eval`'s own pushes."""
-    venv.seed(EVAL_SEED_BASE + seed)
+    venv.seed(EVAL_SEED_BASE + seed * 100 + HEADLINE["n_blocks"])     # cell eval's stream for --seed
     out = []
     batch = 0
     while len(out) < episodes:
@@ -55,15 +56,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--draws", type=int, default=4, help="push draws besides cell eval's own")
     ap.add_argument("--low-level", choices=["clearance", "teleport"], default="clearance")
+    ap.add_argument("--envs", type=int, default=16,
+                    help="envs in parallel; cell eval's default (16) meets the same tasks as `cell eval --seed`")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    if a.episodes < 1 or a.draws < 1:
-        print("push_noise: --episodes and --draws must be positive", file=sys.stderr)
+    if a.episodes < 1 or a.draws < 1 or a.envs < 1:
+        print("push_noise: --episodes, --draws and --envs must be positive", file=sys.stderr)
         return 2
     model, _ = load_policy(a.policy)
     model.eval()
     tasks = TaskConfig(n_choices=(HEADLINE["n_blocks"],), gap_range=HEADLINE["gap_range"])
-    with VecEnv(min(32, a.episodes), os.cpu_count(), tasks, seed=0, low_level=a.low_level,
+    with VecEnv(min(a.envs, a.episodes), os.cpu_count(), tasks, seed=0, low_level=a.low_level,
                 release_sigma=10.0) as venv:
         runs = [draw(model, venv, a.episodes, a.seed, None)]
         runs += [draw(model, venv, a.episodes, a.seed, 7919 + d) for d in range(a.draws)]
