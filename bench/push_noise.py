@@ -17,36 +17,43 @@ import os
 import sys
 
 import numpy as np
-import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from cell.designer.env import HORIZON                     # noqa: E402
 from cell.designer.evaluate import EVAL_SEED_BASE       # noqa: E402
 from cell.designer.policy_file import load_policy       # noqa: E402
+from cell.designer.selfimit import rollouts             # noqa: E402
 from cell.designer.vec_env import VecEnv                # noqa: E402
 from cell.tasks import HEADLINE, TaskConfig             # noqa: E402
 
 
+class Repushed:
+    """venv, with the push generators re-seeded from `push_seed` before every batch of episodes
+    (env e of batch b: SeedSequence([push_seed, b, e, 2])); the task generators stay as seeded."""
+
+    def __init__(self, venv, push_seed: int):
+        self.venv, self.push_seed, self.batch = venv, push_seed, 0
+
+    def seed(self, seed: int):
+        self.venv.seed(seed)
+        self.batch = 0
+
+    def reset(self):
+        states = [(s[0], s[1], np.random.default_rng([self.push_seed, self.batch, e, 2]).bit_generator.state)
+                  for e, s in enumerate(self.venv.get_rng_states())]
+        self.venv.set_rng_states(states)
+        self.batch += 1
+        return self.venv.reset()
+
+    def step(self, actions):
+        return self.venv.step(actions)
+
+
 def draw(model, venv, episodes: int, seed: int, push_seed: int | None) -> list:
     """Argmax outcomes on the tasks of `seed`; push_seed None keeps `cell eval`'s own pushes."""
-    venv.seed(EVAL_SEED_BASE + seed * 100 + HEADLINE["n_blocks"])     # cell eval's stream for --seed
-    out = []
-    batch = 0
-    while len(out) < episodes:
-        if push_seed is not None:        # the task generators as seeded, the push generators anew
-            states = venv.get_rng_states()
-            states = [(s[0], s[1], np.random.default_rng([push_seed, batch, e, 2]).bit_generator.state)
-                      for e, s in enumerate(states)]
-            venv.set_rng_states(states)
-        obs, _, ns, _ = venv.reset()
-        for _ in range(HORIZON):
-            with torch.no_grad():
-                a, _, _ = model.act(torch.as_tensor(obs), deterministic=True)
-            obs, _, _, infos, _ = venv.step(a.numpy())
-        out += [bool(i["success"]) for i in infos][:episodes - len(out)]
-        batch += 1
-    return out
+    stream = EVAL_SEED_BASE + seed * 100 + HEADLINE["n_blocks"]      # cell eval's stream for --seed
+    runs = rollouts(model, venv if push_seed is None else Repushed(venv, push_seed), episodes, stream, None)
+    return [r.success for r in runs]
 
 
 def main(argv=None) -> int:

@@ -36,7 +36,10 @@ class Rollout:
     pairs: list                 # (obs, action) of the steps that moved a block, up to the first standing state
     stand_obs: np.ndarray | None    # the first standing state's observation (None: never stood)
     success: bool               # standing at the end of the horizon (the evaluation's criterion)
-    moves: int                  # moves up to the first standing state
+
+    @property
+    def moves(self) -> int:     # moves up to the first standing state
+        return len(self.pairs)
 
 
 def rollouts(model, venv, episodes: int, seed: int, temperature: float | None, generator=None) -> list:
@@ -67,7 +70,7 @@ def rollouts(model, venv, episodes: int, seed: int, temperature: float | None, g
         final = [bool(i["success"]) for i in infos]
         for e in range(E):
             if len(out) < episodes:
-                out.append(Rollout(pairs[e], stand[e], final[e], len(pairs[e])))
+                out.append(Rollout(pairs[e], stand[e], final[e]))
     return out
 
 
@@ -89,12 +92,12 @@ class BestOf:
     def collect(self, model, venv, episodes: int, round_no: int, task_seed: int) -> tuple:
         """-> (observations, actions, anchor observations, stats) of one round on `episodes` fresh tasks."""
         greedy = rollouts(model, venv, episodes, task_seed, None)
-        best = [r if r.success and r.stand_obs is not None else None for r in greedy]
+        best = [r if r.success else None for r in greedy]           # standing at the end: it stood
         won = [[] for _ in range(episodes)]
         for m in range(self.samples):
             g = torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, round_no, m, 5]).generate_state(1)[0]))
             for i, r in enumerate(rollouts(model, venv, episodes, task_seed, self.temperature, g)):
-                if not greedy[i].success and r.success and r.stand_obs is not None:
+                if not greedy[i].success and r.success:
                     won[i].append(r)
         found = 0
         for i, rs in enumerate(won):
