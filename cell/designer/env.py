@@ -14,12 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..scene import CLIFF_X, MAX_BLOCKS, SLOTS, SLOT_Z, Scene
-from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World, p as _pb
+from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World
 from ..tasks import TaskConfig, sample_task
 from ..planner.motion import HELD_TOL
 from .observation import in_reach, observe_arrays
 
-WORLD_FRAME = _pb.WORLD_FRAME
 # 127 bins per pose dimension, a departure from the paper's 64 (FACTS §1.7): 9.4 mm in y instead
 # of 19 mm, the difference between 0.62 and 0.80 for the scripted designer on the clearance low
 # level (bench/ceiling.py). The paper's grid nests in this one (its bin j is our 2j), so 64-bin
@@ -170,8 +169,7 @@ class DesignEnv:
             if in_reach(pl.pos, pl.quat, w.lengths[pl.index], self.faces()):
                 w.teleport(pl.index, pl.pos, pl.quat)
                 if self.release_sigma > 0:       # FACTS §7: a random push at the release
-                    f = self.push_rng.normal(0.0, self.release_sigma, 3)
-                    w.p.applyExternalForce(w.blocks[pl.index], -1, list(f), list(pl.pos), WORLD_FRAME)
+                    w.push(pl.index, self.push_rng.normal(0.0, self.release_sigma, 3))
                     w.step(1)
             else:  # out of reach: the block goes back to its own slot
                 sx, sy = SLOTS[pl.index]

@@ -194,10 +194,7 @@ class TwinArm(Arm):
         self.gripper_position(FINGER_OPEN_GAP)
         self._detach()
         if held is not None and self.release_sigma > 0:    # one step of random force
-            f = self.rng.normal(0.0, self.release_sigma, 3)
-            body = self.world.blocks[held]
-            pos, _ = self.p.getBasePositionAndOrientation(body)
-            self.p.applyExternalForce(body, -1, list(f), pos, _pb.WORLD_FRAME)
+            self.world.push(held, self.rng.normal(0.0, self.release_sigma, 3))
             self._step()
         self._settle()
 

@@ -87,6 +87,8 @@ class Camera:
 
 
 
+PUSH_DT = 1 / 240                                     # the reference's release push lasts one such step
+
 # target repair (World.nearest_clear): how far a placement may move to clear its neighbours
 REPAIR_SIDE, REPAIR_UP, REPAIR_STEP = 0.010, 0.020, 0.002
 
@@ -275,6 +277,16 @@ class World:
             self.p.changeDynamics(body, -1, restitution=float(rest[i]))
 
     # -- acting --------------------------------------------------------------------------------
+    def push(self, i: int, force):
+        """The release push (FACTS §7: a force held for one 1/240 s step): applied to block i
+        for the next stepSimulation, scaled by PUSH_DT / dt so that the impulse, which is what
+        moves the block, is the reference's whatever this profile's step (FAST's 1/120 s step
+        would otherwise give it twice the reference's)."""
+        body = self.blocks[i]
+        pos = self.p.getBasePositionAndOrientation(body)[0]
+        f = [float(c) * PUSH_DT / self.profile.dt for c in force]
+        self.p.applyExternalForce(body, -1, f, pos, p.WORLD_FRAME)
+
     def teleport(self, i: int, pos, quat):
         self._set_parked(i, self.profile.park_static and at_slot(i, pos, quat))
         self.p.resetBasePositionAndOrientation(self.blocks[i], pos, quat)

@@ -68,7 +68,8 @@ def run(args) -> int:
     if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
         from ..planner.service import PlanCheck
         feasible = PlanCheck(seed=args.seed, repair=not args.strict_targets)
-    # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8)
+    # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8; the push itself §7)
+    from ..sim_twin.world import PUSH_DT
     sigma = 10.0 if args.low_level in ("motion", "clearance") else 0.0
     with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
                 release_sigma=sigma, repair=not args.strict_targets) as venv:
@@ -93,7 +94,8 @@ def run(args) -> int:
         out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
         out["on_refusal"] = args.on_refusal
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
-               seed=args.seed, blocks=ns, repair=not args.strict_targets, actions="sampled" if args.sample else "argmax")
+               seed=args.seed, blocks=ns, repair=not args.strict_targets, actions="sampled" if args.sample else "argmax",
+               release_push=dict(sigma_n=sigma, held_s=PUSH_DT))   # the impulse of FACTS §7 (since session 16)
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
            f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "") + ("-sampled" if args.sample else "") + ("-next-block" if args.on_refusal == "next-block" and args.search == 1 else "")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
