@@ -20,6 +20,7 @@ fits it again).
 """
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass
 
@@ -57,7 +58,6 @@ class Imitation:
         self.anchor = []                # states where the policy should keep acting as it started
         self.ref = None
         if cfg.kl_coef > 0:
-            import copy
             self.ref = copy.deepcopy(model).eval()
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
         self.round_no = 0

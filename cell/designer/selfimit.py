@@ -52,12 +52,8 @@ def rollouts(model, venv, episodes: int, seed: int, temperature: float | None, g
         pairs = [[] for _ in range(E)]
         stand = [None] * E
         for _ in range(HORIZON):
-            with torch.no_grad():
-                if temperature is None:
-                    a, _, _ = model.act(torch.as_tensor(obs), deterministic=True)
-                else:
-                    a, _, _ = model.act(torch.as_tensor(obs), generator=generator, temperature=temperature)
-            a = a.numpy()
+            a = model.act(torch.as_tensor(obs), deterministic=temperature is None, generator=generator,
+                          temperature=temperature or 1.0)[0].numpy()
             nxt, _, _, infos, _ = venv.step(a)
             for e, info in enumerate(infos):
                 if stand[e] is not None:

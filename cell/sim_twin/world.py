@@ -86,7 +86,6 @@ class Camera:
     far: float = 3.0
 
 
-
 PUSH_DT = 1 / 240                                     # the reference's release push lasts one such step
 
 # target repair (World.nearest_clear): how far a placement may move to clear its neighbours

@@ -124,8 +124,7 @@ def run(args) -> int:
                                   if args.teacher == "samples" else "dagger (cell imitate)"),
                           config=asdict(cfg), teacher=args.teacher, samples=args.samples,
                           temperature=args.temperature, min_wins=args.min_wins, new_only=args.new_only,
-                      demo_tasks=args.demo_tasks,
-                          demo_pool=pool.summary if pool else None, rounds=history,
+                          demo_tasks=args.demo_tasks, demo_pool=pool.summary if pool else None, rounds=history,
                           hours=round((time.time() - t0) / 3600, 3), init_card=card.get("name"))))
         (out / "imitate.json").write_text(json.dumps(history, indent=1))
 
