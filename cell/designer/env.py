@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..scene import CLIFF_X, MAX_BLOCKS, SLOTS, SLOT_Z, Scene
-from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World
+from ..sim_twin.world import FAST, SKYLINE_LEN, Profile, World, repair_radius
 from ..tasks import TaskConfig, sample_task
 from ..planner.motion import HELD_TOL
 from .observation import in_reach, observe_arrays
@@ -76,7 +76,7 @@ class DesignEnv:
 
     def __init__(self, cfg: TaskConfig | None = None, profile: Profile = FAST, seed: int = 0,
                  max_blocks: int = MAX_BLOCKS, world: World | None = None, low_level: str = "teleport",
-                 release_sigma: float = 0.0, repair: bool = True, refusal_penalty: float = 0.0,
+                 release_sigma: float = 0.0, repair: bool | tuple = True, refusal_penalty: float = 0.0,
                  reach_penalty: float = 0.0):
         self.cfg = cfg or TaskConfig()
         self.seed(seed)
@@ -89,7 +89,7 @@ class DesignEnv:
         # policy's placements (transfer: GOAL_IN_COLLISION, decks pushed into their neighbours).
         self.low_level = low_level
         # repair: a target that overlaps its neighbours moves to the nearest clear pose within
-        # 1 cm sideways / 2 cm up (World.nearest_clear; the planner does the same), else no-op
+        # 3 cm sideways / 3 cm up (World.nearest_clear; the planner does the same), else no-op
         self.repair = repair
         # refusal_penalty (a departure from the paper, default 0): subtracted from the reward of
         # a step whose placement the low level refused. A refusal is a no-op, so its advantage
@@ -210,8 +210,9 @@ def cleared(world: World, pl, repair: bool = True):
     """The clearance low level's target for pl: its own position when block pl.index there
     sinks no more than the planner's HELD_TOL into another block or a cliff, else (repair) the
     nearest such position within reach of a small move, else None."""
-    if repair:
-        return world.nearest_clear(pl.index, pl.pos, pl.quat, HELD_TOL)
+    radius = repair_radius(repair)
+    if radius:
+        return world.nearest_clear(pl.index, pl.pos, pl.quat, HELD_TOL, *radius)
     return tuple(pl.pos) if world.overlap(pl.index, pl.pos, pl.quat) <= HELD_TOL else None
 
 

@@ -16,6 +16,10 @@ from .refusals import ON_REFUSAL, RefusalMemory, act_avoiding
 
 EVAL_SEED_BASE = 10 ** 6
 GAP_BAND = 0.05           # metres: the report's success by gap width
+# how an episode that did not build ended, read from its last step: the designer no-oped
+# (it stopped on an unbuilt structure), its last instruction was refused by the low level
+# (with argmax and `repeat` it is stuck on it), or it was still moving blocks
+ENDINGS = ("built", "unbuilt: no-op", "unbuilt: refused", "unbuilt: moving")
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple:
@@ -42,6 +46,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
     venv.set_cfg(cfg)
     venv.seed(EVAL_SEED_BASE + seed)
     results, finals, refusals = [], [], {}
+    endings = dict.fromkeys(ENDINGS, 0)
     while len(results) < episodes:
         obs, states, ns, _ = venv.reset()
         gaps = [gap_of_state(st) for st in states]
@@ -55,6 +60,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
                     a, _, _ = model.act(torch.as_tensor(obs), deterministic=not sample, generator=gen)
             a = a.numpy()
             obs, _, _, infos, states = venv.step(a)
+            last = [(int(a[e, 0]), bool(i.get("plan_failed"))) for e, i in enumerate(infos)]
             succ = np.array([i["success"] for i in infos])
             for e, i in enumerate(infos):
                 memory.note(e, a[e, 0], bool(i.get("plan_failed")), bool(i.get("moved")))
@@ -63,12 +69,21 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
         for e in range(len(ns)):
             if len(results) < episodes:
                 results.append((int(ns[e]), bool(succ[e]), gaps[e]))
+                endings[ending(bool(succ[e]), *last[e])] += 1
                 if keep_final:
                     finals.append(states[e])
     out = summarise(results, finals if keep_final else None)
     out["outcomes"] = results
     out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
+    out["endings"] = endings
     return out
+
+
+def ending(built: bool, action_id: int, refused: bool) -> str:
+    """One of ENDINGS for an episode whose last step had this action ID (0: no-op)."""
+    if built:
+        return ENDINGS[0]
+    return ENDINGS[1] if action_id == 0 else ENDINGS[2] if refused else ENDINGS[3]
 
 
 def gap_of_state(state) -> float:

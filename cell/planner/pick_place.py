@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..scene import Scene
+from ..sim_twin.world import repair_radius
 from .failures import Failure, PlanFailure
 from .frames import inv, pos_quat, pose, trans
 from .grasps import MIN_FLANGE_Z, NAMES, SYMMETRIES, Grasp, feasible_grasps
@@ -87,7 +88,7 @@ class PickPlacePlanner:
 
     def __init__(self, robot: Robot | None = None, settings: PlannerSettings = PlannerSettings(),
                  limits: Limits | None = None, rate: float = DEFAULT_RATE, seed: int = 0,
-                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,), repair: bool = False):
+                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,), repair: bool | tuple = False):
         self.robot = robot or Robot(limits=limits or Limits(), seed=seed)
         self.limits = limits or self.robot.limits
         self.checker = CollisionChecker(self.robot)
@@ -100,7 +101,7 @@ class PickPlacePlanner:
         # (tried after the centre) widen the reach for decks at the cliffs
         self.grasp_offsets = tuple(grasp_offsets)
         # repair: a target whose block would sink into a neighbour moves to the nearest clear
-        # pose (World.nearest_clear: <= 1 cm sideways, <= 2 cm up); off, it fails as the
+        # pose (World.nearest_clear: <= 3 cm sideways, <= 3 cm up); off, it fails as the
         # reference's does (transfer: GOAL_IN_COLLISION)
         self.repair = repair
 
@@ -122,8 +123,9 @@ class PickPlacePlanner:
         q0 = np.asarray(q_start if q_start is not None else
                         (scene.joints if scene.joints is not None else self.robot.home_q()), float)
         self.checker.sync(scene)
-        if self.repair:
-            target = self.robot.world.nearest_clear(ins.index, ins.pos, ins.quat, HELD_TOL)
+        radius = repair_radius(self.repair)
+        if radius:
+            target = self.robot.world.nearest_clear(ins.index, ins.pos, ins.quat, HELD_TOL, *radius)
             if target is not None and target != tuple(ins.pos):
                 stats["repaired"] = float(np.linalg.norm(np.subtract(target, ins.pos)))
                 ins = Instruction(ins.index, target, ins.quat)

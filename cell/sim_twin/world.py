@@ -88,8 +88,21 @@ class Camera:
 
 PUSH_DT = 1 / 240                                     # the reference's release push lasts one such step
 
-# target repair (World.nearest_clear): how far a placement may move to clear its neighbours
-REPAIR_SIDE, REPAIR_UP, REPAIR_STEP = 0.010, 0.020, 0.002
+# target repair (World.nearest_clear): how far a placement may move to clear its neighbours.
+# 3 cm both ways since session 17 (was 1 cm sideways, 2 cm up): on the clearance selection
+# sets the same weights build 818 against 794 of 1,024 (seed 6) and 807 against 790 (seed 7)
+REPAIR_SIDE, REPAIR_UP, REPAIR_STEP = 0.030, 0.030, 0.002
+
+
+def repair_radius(repair) -> tuple | None:
+    """A `repair` option -> (side, up) in metres, or None for none (strict targets): True is
+    the default radius, a pair is its own (`cell eval --repair-cm`)."""
+    if repair is True:
+        return (REPAIR_SIDE, REPAIR_UP)
+    if not repair:
+        return None
+    side, up = (float(x) for x in repair)
+    return (side, up)
 
 
 @functools.lru_cache(maxsize=8)

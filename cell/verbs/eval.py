@@ -25,7 +25,10 @@ def add_args(p):
     p.add_argument("--low-level", choices=["teleport", "motion", "clearance"], default="teleport")
     p.add_argument("--strict-targets", action="store_true",
                    help="motion/clearance: a target overlapping a neighbour is a no-op, as in the reference "
-                        "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
+                        "(default: it moves to the nearest clear pose within 3 cm sideways, 3 cm up)")
+    p.add_argument("--repair-cm", metavar="SIDE,UP",
+                   help="motion/clearance: how far a target may move to clear its neighbours, cm sideways "
+                        "and up (default 3,3; the selection scan of docs/status.md #4, session 17)")
     p.add_argument("--sample", action="store_true",
                    help="sample actions from the policy (seeded) instead of the paper's argmax")
     p.add_argument("--on-refusal", choices=["repeat", "next-block"], default="repeat",
@@ -57,22 +60,23 @@ def run(args) -> int:
         raise UsageError("--search must be >= 1 and --budget > 0")
     if args.episodes < 1:
         raise UsageError("--episodes: must be >= 1")
+    repair = _repair(args)
     model, card = load_policy(args.policy)
     recorded = ()
     if args.tasks_from:
         from ..designer.recorded import as_task, load_recordings
         recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from).tasks)
         ns = [0]
-    results, finals, refusals = [], [], {}
+    results, finals, refusals, endings = [], [], {}, {}
     feasible = None
     if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
         from ..planner.service import PlanCheck
-        feasible = PlanCheck(seed=args.seed, repair=not args.strict_targets)
+        feasible = PlanCheck(seed=args.seed, repair=repair)
     # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (FACTS §8; the push itself §7)
-    from ..sim_twin.world import PUSH_DT
+    from ..sim_twin.world import PUSH_DT, repair_radius
     sigma = 10.0 if args.low_level in ("motion", "clearance") else 0.0
     with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
-                release_sigma=sigma, repair=not args.strict_targets) as venv:
+                release_sigma=sigma, repair=repair) as venv:
         for k, n in enumerate(ns):
             cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
@@ -86,6 +90,8 @@ def run(args) -> int:
                                  sample=args.sample, on_refusal=args.on_refusal)
                 for why, k in r["refusals"].items():
                     refusals[why] = refusals.get(why, 0) + k
+                for how, k in r["endings"].items():
+                    endings[how] = endings.get(how, 0) + k
             results += r["outcomes"]
             finals += r.get("final_states", [])
     out = summarise(results)
@@ -93,11 +99,13 @@ def run(args) -> int:
     if args.search == 1:     # the low level's refusals by phase and reason (every repeat counted)
         out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
         out["on_refusal"] = args.on_refusal
+        out["endings"] = endings
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
-               seed=args.seed, blocks=ns, repair=not args.strict_targets, actions="sampled" if args.sample else "argmax",
+               seed=args.seed, blocks=ns, repair=bool(repair),
+               repair_m=list(repair_radius(repair) or ()), actions="sampled" if args.sample else "argmax",
                release_push=dict(sigma_n=sigma, held_s=PUSH_DT))   # the impulse of FACTS §7 (since session 16)
     tag = (f"{args.low_level}-recorded-{Path(args.tasks_from).name}-s{args.seed}" if recorded else
-           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "") + ("-sampled" if args.sample else "") + ("-next-block" if args.on_refusal == "next-block" and args.search == 1 else "")
+           f"{args.low_level}-n{'-'.join(map(str, ns))}-gap{args.gap_min:.2f}-{args.gap_max:.2f}-s{args.seed}") + (f"-k{args.search}" if args.search > 1 else "") + ("-strict" if args.strict_targets else "") + ("-sampled" if args.sample else "") + ("-next-block" if args.on_refusal == "next-block" and args.search == 1 else "") + (f"-repair{args.repair_cm.replace(',', '-')}" if args.repair_cm else "")
     report = Path(args.report) if args.report else Path(args.policy) / f"eval-{tag}.json"
     try:
         report.write_text(json.dumps(out, indent=1))
@@ -114,10 +122,28 @@ def run(args) -> int:
             print(f"  gap {band} m: {r['success_rate']:.3f} over {r['episodes']}")
         if out.get("refusals"):
             print("  refused: " + ", ".join(f"{why} {k}" for why, k in out["refusals"].items()))
+        if out.get("endings"):
+            print("  ended: " + ", ".join(f"{how} {k}" for how, k in out["endings"].items()))
         print(f"report: {report}")
     else:
         print(json.dumps(out))
     return 0
+
+
+def _repair(args):
+    """--strict-targets / --repair-cm -> the envs' `repair`: False, True (the default radius) or
+    (side, up) in metres."""
+    if args.repair_cm is None:
+        return not args.strict_targets
+    if args.strict_targets:
+        raise UsageError("--repair-cm and --strict-targets: choose one (strict targets have no repair)")
+    try:
+        side, up = (float(x) for x in args.repair_cm.split(","))
+    except ValueError:
+        raise UsageError(f"--repair-cm: expected SIDE,UP in cm, like 3,3; got {args.repair_cm}") from None
+    if not (0 <= side <= 10 and 0 <= up <= 10):
+        raise UsageError(f"--repair-cm: each of SIDE,UP within 0..10 cm, got {args.repair_cm}")
+    return (side / 100, up / 100)
 
 
 def _grid(states, path, cols=8):

@@ -58,7 +58,7 @@ def add_args(p):
                         "for the planner's commonest refusal; not in the paper)")
     p.add_argument("--strict-targets", action="store_true",
                    help="clearance/motion: a target overlapping a neighbour is a no-op, as in the reference "
-                        "(default: it moves to the nearest clear pose within 1 cm sideways, 2 cm up)")
+                        "(default: it moves to the nearest clear pose within 3 cm sideways, 3 cm up)")
     p.add_argument("--lr", type=float, default=None,
                    help="Adam step size (default 2.5e-4, the reference's); on --resume, the step from here on")
     p.add_argument("--refusal-penalty", type=float, default=None, metavar="R",

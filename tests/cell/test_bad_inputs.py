@@ -85,6 +85,16 @@ def test_unknown_flag(tmp_path):
     assert rc == 2 and "unrecognized arguments" in one_line(se)
 
 
+@pytest.mark.parametrize("radius,what", [("3", "expected SIDE,UP"), ("a,b", "expected SIDE,UP"),
+                                         ("20,1", "within 0..10"), ("1,1 --strict-targets", "choose one")])
+def test_bad_repair_radius(tmp_path, policy, radius, what):
+    """`cell eval --repair-cm` is read before any policy or env is loaded."""
+    rc, so, se = cell("eval", "--policy", policy, "--low-level", "clearance", "--episodes", 1,
+                      "--report", tmp_path / "r.json", "--repair-cm", *radius.split())
+    assert rc == 2 and what in one_line(se)
+    assert not (tmp_path / "r.json").exists()
+
+
 def test_endpoint_in_use(tmp_path, policy):
     s = socket.socket()
     s.bind(("127.0.0.1", 0))

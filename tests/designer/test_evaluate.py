@@ -70,3 +70,19 @@ def test_two_policies_meet_the_same_tasks_and_the_reports_pair_up(bench_script):
     shuffled = dict(reports[1], outcomes=reports[1]["outcomes"][::-1])
     with pytest.raises(ValueError, match="same task"):
         compare(reports[0], shuffled)
+
+
+def test_the_report_says_how_each_unbuilt_episode_ended():
+    """A no-op policy never builds and ends every episode on a no-op; the endings count every
+    episode once, and a refused last step or a move is told apart from a no-op."""
+    from cell.designer.evaluate import ENDINGS, ending
+    assert ending(True, 3, True) == "built"
+    assert [ending(False, a, r) for a, r in ((0, False), (2, True), (2, False))] == list(ENDINGS[1:])
+
+    class NoOp:
+        def act(self, obs, deterministic=False, generator=None):
+            n = len(obs)
+            return torch.zeros((n, 4), dtype=torch.long), torch.zeros(n), torch.zeros(n)
+    with VecEnv(2, 1, low_level="teleport") as venv:
+        r = run_episodes(NoOp(), venv, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]), 3, seed=1)
+    assert r["endings"] == {"built": 0, "unbuilt: no-op": 3, "unbuilt: refused": 0, "unbuilt: moving": 0}
