@@ -361,7 +361,8 @@ def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
     more than the planner's tolerance is not moved (as the reference's motion generator refuses
     it); one that clears it is. With repair (the default) a 12 mm or a 31 mm overlap moves the
     target to the nearest clear pose, a 41 mm one (beyond the 3 cm side move) is still refused;
-    the teleport low level moves all."""
+    a radius of 1 cm sideways (session 9's) repairs the 12 mm one only; the teleport low level
+    moves all."""
     from cell.designer.env import DesignEnv, decode, encode
     from cell.planner.motion import HELD_TOL
     from cell.scene import make_scene
@@ -370,7 +371,8 @@ def test_clearance_low_level_refuses_a_block_pushed_into_its_neighbour():
     first = encode(0, 0.514, 0.1, 1.5708)                  # a standing pier in the valley
     # shifts in y bins of 9.4 mm
     cases = (("clearance", False, 4, False), ("clearance", False, 6, True), ("clearance", True, 4, True),
-             ("clearance", True, 2, True), ("clearance", True, 1, False), ("teleport", True, 4, True))
+             ("clearance", True, 2, True), ("clearance", True, 1, False), ("teleport", True, 4, True),
+             ("clearance", (0.01, 0.02), 4, True), ("clearance", (0.01, 0.02), 2, False))   # --repair-cm 1,2
     for low, repair, shift, moved in cases:
         env = DesignEnv(profile=FAST, low_level=low, repair=repair)
         env.reset(scene=scene)
