@@ -86,3 +86,21 @@ def test_the_report_says_how_each_unbuilt_episode_ended():
     with VecEnv(2, 1, low_level="teleport") as venv:
         r = run_episodes(NoOp(), venv, TaskConfig(n_choices=(7,), gap_range=HEADLINE["gap_range"]), 3, seed=1)
     assert r["endings"] == {"built": 0, "unbuilt: no-op": 3, "unbuilt: refused": 0, "unbuilt: moving": 0}
+
+
+def test_a_soup_is_the_mean_of_its_policies_weights(tmp_path, bench_script):
+    """bench/soup.py: every tensor of the average is the mean of the inputs'; the card names them."""
+    from cell.designer.policy import ActorCritic, InverseDynamics
+    from cell.designer.policy_file import save_policy
+    models = []
+    for k in range(2):
+        torch.manual_seed(k)
+        m = ActorCritic()
+        save_policy(tmp_path / f"p{k}", m, dict(name=f"p{k}"), aux=InverseDynamics(m.cfg))
+        models.append(m)
+    card = bench_script("soup").soup([tmp_path / "p0", tmp_path / "p1"], tmp_path / "avg")
+    avg, _ = load_policy(tmp_path / "avg")
+    a, b, c = (m.state_dict() for m in (*models, avg))
+    assert all(torch.allclose(c[k], (a[k] + b[k]) / 2) for k in c)
+    assert not torch.allclose(a[next(iter(a))], c[next(iter(a))])
+    assert [i["policy"] for i in card["training"]["soup"]["inputs"]] == [str(tmp_path / "p0"), str(tmp_path / "p1")]
