@@ -60,7 +60,6 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
                     a, _, _ = model.act(torch.as_tensor(obs), deterministic=not sample, generator=gen)
             a = a.numpy()
             obs, _, _, infos, states = venv.step(a)
-            last = [(int(a[e, 0]), bool(i.get("plan_failed"))) for e, i in enumerate(infos)]
             succ = np.array([i["success"] for i in infos])
             for e, i in enumerate(infos):
                 memory.note(e, a[e, 0], bool(i.get("plan_failed")), bool(i.get("moved")))
@@ -69,7 +68,7 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
         for e in range(len(ns)):
             if len(results) < episodes:
                 results.append((int(ns[e]), bool(succ[e]), gaps[e]))
-                endings[ending(bool(succ[e]), *last[e])] += 1
+                endings[ending(bool(succ[e]), int(a[e, 0]), bool(infos[e].get("plan_failed")))] += 1
                 if keep_final:
                     finals.append(states[e])
     out = summarise(results, finals if keep_final else None)

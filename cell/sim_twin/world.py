@@ -99,10 +99,7 @@ def repair_radius(repair) -> tuple | None:
     the default radius, a pair is its own (`cell eval --repair-cm`)."""
     if repair is True:
         return (REPAIR_SIDE, REPAIR_UP)
-    if not repair:
-        return None
-    side, up = (float(x) for x in repair)
-    return (side, up)
+    return tuple(repair) if repair else None
 
 
 @functools.lru_cache(maxsize=8)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 import os
 from pathlib import Path
 
@@ -67,7 +68,7 @@ def run(args) -> int:
         from ..designer.recorded import as_task, load_recordings
         recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from).tasks)
         ns = [0]
-    results, finals, refusals, endings = [], [], {}, {}
+    results, finals, refusals, endings = [], [], Counter(), Counter()
     feasible = None
     if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
         from ..planner.service import PlanCheck
@@ -88,18 +89,16 @@ def run(args) -> int:
             else:
                 r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
                                  sample=args.sample, on_refusal=args.on_refusal)
-                for why, k in r["refusals"].items():
-                    refusals[why] = refusals.get(why, 0) + k
-                for how, k in r["endings"].items():
-                    endings[how] = endings.get(how, 0) + k
+                refusals.update(r["refusals"])
+                endings.update(r["endings"])
             results += r["outcomes"]
             finals += r.get("final_states", [])
     out = summarise(results)
     out["outcomes"] = [list(r) for r in results]   # (N, built, gap) per episode: bench/paired.py
     if args.search == 1:     # the low level's refusals by phase and reason (every repeat counted)
-        out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
+        out["refusals"] = dict(refusals.most_common())
         out["on_refusal"] = args.on_refusal
-        out["endings"] = endings
+        out["endings"] = dict(endings)
     out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
                seed=args.seed, blocks=ns, repair=bool(repair),
                repair_m=list(repair_radius(repair) or ()), actions="sampled" if args.sample else "argmax",
