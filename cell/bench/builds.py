@@ -3,7 +3,8 @@ designer, OMPL/Ruckig planner, twin execution, verification) on headline tasks; 
 with a 95 % interval, build time, moves and failed plans per build.
 
 `--paired` builds every task twice, with perception in every scan and with `--ground-truth`
-scans, and prints the two side by side: success, task by task (McNemar's p on the discordant
+scans, and prints the two side by side: success by the cell's verdict and by what stood in the
+twin, task by task (McNemar's p on the discordant
 pairs), perception error over all scans (block centre mm, in-plane angle deg, length mm: median
 and p95), and the time of a scan beside the time of a pick-and-place. `--report FILE` keeps the
 rows as they come (a long run leaves what it measured)."""
@@ -96,12 +97,14 @@ def _summary(rows: list) -> dict:
     ok = sum(r["verified"] for r in rows)
     secs = [r["seconds"] for r in rows]
     scans = [s for r in rows for s in r["scans"]]
-    errs = [s["error"] for s in scans if s.get("error")]
     moving = [s for s in scans if s.get("views")]           # scans that moved the camera
+    errs = [s["error"] for s in moving if s.get("error")]   # a scan without views repeats the last one
     return dict(episodes=len(rows), success_rate=ok / len(rows), ci95=list(wilson(ok, len(rows))),
                 truth_success_rate=(sum(bool(r["truth_verified"]) for r in rows) / len(rows)
                                     if any(r["truth_verified"] is not None for r in rows) else None),
                 faults=sum(r["fault"] is not None for r in rows),
+                verdict_disagrees=sum(r["truth_verified"] is not None and bool(r["truth_verified"]) != r["verified"]
+                                      for r in rows),
                 build_s_median=float(np.median(secs)), build_s_p95=float(np.percentile(secs, 95)),
                 failed_plans_per_build=float(np.mean([r["failed_plans"] for r in rows])),
                 scan_s=_stats([s["seconds"] for s in moving]), scan_views=_stats([len(s["views"]) for s in moving]),
@@ -129,6 +132,14 @@ def _report(args, rows: dict) -> dict:
                              only_perception=only_p, only_ground_truth=only_g,
                              difference_points=100.0 * (sum(r["verified"] for r in a[:n]) - sum(r["verified"] for r in b[:n])) / n,
                              mcnemar_p=mcnemar_p(only_p, only_g))
+        # the same by what stood in the twin (the truth's verdict), not by what the cell said
+        stood = [[bool(r["truth_verified"]) if r["truth_verified"] is not None else r["verified"] for r in x[:n]]
+                 for x in (a, b)]
+        tp = sum(p and not g for p, g in zip(*stood))
+        tg = sum(g and not p for p, g in zip(*stood))
+        out["paired_truth"] = dict(perception=sum(stood[0]), ground_truth=sum(stood[1]), only_perception=tp,
+                                   only_ground_truth=tg, difference_points=100.0 * (sum(stood[0]) - sum(stood[1])) / n,
+                                   mcnemar_p=mcnemar_p(tp, tg))
     return out
 
 
@@ -138,6 +149,11 @@ def _print_paired(out: dict):
     print(f"built            {p['success_rate']:.3f}            {g['success_rate']:.3f}      "
           f"difference {d['difference_points']:+.1f} points (only perception {d['only_perception']}, "
           f"only ground truth {d['only_ground_truth']}, McNemar p = {d['mcnemar_p']:.3f})")
+    t = out["paired_truth"]
+    print(f"stood (truth)    {t['perception'] / d['tasks']:.3f}            {t['ground_truth'] / d['tasks']:.3f}      "
+          f"difference {t['difference_points']:+.1f} points (only perception {t['only_perception']}, "
+          f"only ground truth {t['only_ground_truth']}, McNemar p = {t['mcnemar_p']:.3f}); "
+          f"the cell's verdict against the truth's: {p['verdict_disagrees']} of {d['tasks']} disagree")
     e = p["perception_error"] or {}
     for k, name in (("centre_mm", "block centre mm"), ("angle_deg", "in-plane angle deg"), ("length_mm", "length mm")):
         if e.get(k):

@@ -87,6 +87,38 @@ def angle_between(Ra, Rb) -> float:
     return math.atan2(s, (np.trace(M) - 1) / 2)
 
 
+def _block_symmetries() -> list:
+    """The 8 rotations that map a block (square 5 x 5 cm section in body x-z, length along body
+    y) onto itself: quarter turns about y, each with and without a half turn about x."""
+    out = []
+    for k in range(4):
+        c, s = round(math.cos(k * math.pi / 2)), round(math.sin(k * math.pi / 2))
+        Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], float)
+        out += [Ry, Ry @ np.diag([1.0, -1.0, -1.0])]
+    return out
+
+
+BLOCK_SYMMETRIES = _block_symmetries()
+
+
+def block_angle(Ra, Rb) -> float:
+    """Angle (radians) between two block orientations as solids: the smallest rotation between
+    them up to the block's symmetries (which face carries the marker does not matter)."""
+    return min(angle_between(Ra, np.asarray(Rb) @ g) for g in BLOCK_SYMMETRIES)
+
+
+def block_in_plane_angle(Ra, Rb) -> float:
+    """In-plane angle (radians, about table z) between two blocks' footprints: of the long axes
+    for a lying block (modulo a half turn), of the square section for an upright one (modulo a
+    quarter turn: an upright block's long axis points up and has no in-plane angle)."""
+    ya, yb = np.asarray(Ra)[:, 1], np.asarray(Rb)[:, 1]
+    if abs(ya[2]) > math.cos(math.radians(45)):
+        xa, xb = np.asarray(Ra)[:, 0], np.asarray(Rb)[:, 0]
+        d = math.atan2(xa[1], xa[0]) - math.atan2(xb[1], xb[0])
+        return abs(math.remainder(d, math.pi / 2))
+    return abs(math.remainder(math.atan2(ya[1], ya[0]) - math.atan2(yb[1], yb[0]), math.pi))
+
+
 def rotvec(R) -> np.ndarray:
     import cv2
     return cv2.Rodrigues(np.asarray(R, float))[0].ravel()

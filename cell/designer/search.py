@@ -306,6 +306,7 @@ class Search:
         self._simulated: set = set()
         self._cache: dict = {}           # (digest, instr) -> Outcome, within one design
         self._feasible: dict = {}        # (digest, instr) -> the hook's answer, within one design
+        self._refused: tuple = (None, frozenset())   # (state digest, block indices the low level refused there)
         self._plan = None                # (DesignResult, t0) followed by step() while the twin agrees
         self._bridge_deadline = None
         self._bridge_started = False
@@ -452,12 +453,15 @@ class Search:
         return kept, exhausted, info
 
     def _is_feasible(self, parent: Node, instr) -> bool:
-        if self.feasible is None:
-            return True
         pl = instr if isinstance(instr, Placement) else decode(instr)
         if pl is None:
             return True
-        key = (digest(parent.state), _key(instr))      # a plan check costs 0.1-1 s: ask once per design
+        dg = digest(parent.state)
+        if dg == self._refused[0] and pl.index in self._refused[1]:
+            return False                                # the cell's low level already said no here
+        if self.feasible is None:
+            return True
+        key = (dg, _key(instr))      # a plan check costs 0.1-1 s: ask once per design
         if key not in self._feasible:
             scene, _ = scene_from_state(parent.state)
             self._feasible[key] = bool(self.feasible(scene, pl))
@@ -552,13 +556,16 @@ class Search:
         return DesignResult(list(best.actions), list(best.states), best.success, best.state,
                             time.monotonic() - start, self.sims - sims0, info)
 
-    def step(self, x, t: int | None = None, deadline: float | None = None):
+    def step(self, x, t: int | None = None, deadline: float | None = None, refused=()):
         """The next instruction for scene/state `x` at design step t -> (action, info).
 
         t defaults to scene.meta['step'] for a Scene, else 0; t == 0 starts a bridge (and its
         budget). The whole remaining sequence is designed and kept: while the states passed
         in are the ones it predicted, its next instruction is returned without searching
         again; a state it did not predict (the twin diverged) is searched afresh.
+        `refused`: block indices whose moves the cell's low level refused from this very scene
+        (its planner plans from the arm's real joints, the search's check from its own): the
+        scene is searched afresh with no move of those blocks from it.
         """
         state = as_state(x)
         if t is None:
@@ -570,9 +577,10 @@ class Search:
         if deadline is None:
             deadline = self._bridge_deadline
         dg = digest(state)
+        self._refused = (dg, frozenset(int(k) for k in refused))
         plan, t0 = self._plan if self._plan else (None, 0)
         i = t - t0
-        if plan is not None and 0 <= i < len(plan.actions) and digest(plan.states[i]) == dg:
+        if plan is not None and not refused and 0 <= i < len(plan.actions) and digest(plan.states[i]) == dg:
             a = plan.actions[i]
             info = dict(replanned=False, t=t, source="plan", design_s=0.0, sims=0)
         else:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from cell.core.geometry import make_T, matrix_to_quat, yaw_of
+from cell.core.geometry import block_angle, make_T, matrix_to_quat, yaw_of
 from cell.core.scene import BLOCK_HALF_W, CLIFF_HALF, Block, Cliff, Scene
 from cell.perception.camera import Frame, FrameSource, Intrinsics, median_frame
 from cell.perception.config import PerceptionConfig, PerceptionError
@@ -409,7 +409,7 @@ def _agrees_with_prior(c: float, reasons: list, prior, m: int, centre, R) -> flo
     if b is None:
         return c
     d_mm = 1000 * float(np.linalg.norm(np.subtract(centre, b.pos)))
-    d_deg = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(quat_to_matrix(b.quat).T @ R) - 1) / 2))))
+    d_deg = math.degrees(block_angle(quat_to_matrix(b.quat), R))     # as solids: the marker's face may differ
     if d_mm <= AGREE_MM and d_deg <= AGREE_DEG:
         reasons.append(f"agrees with its expected pose ({d_mm:.1f} mm, {d_deg:.1f} deg)")
         return KEPT_CONFIDENCE

@@ -5,13 +5,13 @@ import math
 
 import numpy as np
 
-from cell.core.geometry import yaw_of
+from cell.core.geometry import block_in_plane_angle
 from cell.core.scene import Scene, quat_to_matrix
 
 
 def compare(est: Scene, truth: Scene) -> dict:
     """Errors of an estimate against the truth: per block centre (mm, 3-D), in-plane angle
-    (deg, modulo 180: a block is symmetric), length (mm); cliff centres and the gap (mm)."""
+    (deg, of the footprint: geometry.block_in_plane_angle), length (mm); cliff centres and the gap (mm)."""
     tb = {b.id: b for b in truth.blocks}
     blocks = []
     for b in est.blocks:
@@ -19,7 +19,7 @@ def compare(est: Scene, truth: Scene) -> dict:
         if t is None:
             blocks.append({"id": b.id, "extra": True})
             continue
-        dyaw = math.remainder(yaw_of(quat_to_matrix(b.quat)) - yaw_of(quat_to_matrix(t.quat)), math.pi)
+        dyaw = block_in_plane_angle(quat_to_matrix(b.quat), quat_to_matrix(t.quat))
         blocks.append({"id": b.id, "marker_id": b.marker_id,
                        "centre_mm": 1000 * float(np.linalg.norm(np.subtract(b.pos, t.pos))),
                        "angle_deg": abs(math.degrees(dyaw)),

@@ -166,10 +166,22 @@ class PickPlacePlanner:
         return result
 
     # -- one grasp candidate ---------------------------------------------------------------
-    def _ik(self, phase, what, T, seeds, restarts=8):
+    def _ik(self, phase, what, T, seeds, restarts=8, free=False):
+        """free: only a collision-free solution will do (another IK branch may clear a
+        neighbour the nearest one hits); none -> GOAL_IN_COLLISION naming the first contact."""
         if T[2, 3] < MIN_FLANGE_Z:
             raise _Fail(phase, Failure.NO_IK, f"{what}: hand below the table")
-        q = self.robot.ik(T, seeds=seeds, restarts=restarts, rng=np.random.default_rng(self.seed))
+        hits = []
+
+        def clear(q):
+            why = self.checker.collision(q)
+            if why:
+                hits.append(why)
+            return not why
+        q = self.robot.ik(T, seeds=seeds, restarts=restarts, rng=np.random.default_rng(self.seed),
+                          accept=clear if free else None)
+        if q is None and hits:
+            raise _Fail(phase, Failure.GOAL_IN_COLLISION, hits[0])
         if q is None:
             raise _Fail(phase, Failure.NO_IK, f"{what}: no IK")
         return q
@@ -219,8 +231,7 @@ class PickPlacePlanner:
             T_block = T_target @ S
             T_place = T_block @ inv(g.block_in_hand)
             try:
-                q_place = self._ik("transfer", "place", T_place, [q_lift, g.q_grasp], restarts=16)
-                self._free("transfer", q_place)
+                q_place = self._ik("transfer", "place", T_place, [q_lift, g.q_grasp], restarts=16, free=True)
             except _Fail as f:
                 fail = fail if fail is not None and fail.failure == Failure.GOAL_IN_COLLISION else f
                 continue

@@ -129,9 +129,10 @@ class Robot:
         return math.hypot(along, across - DH[5, 0]) <= ARM_REACH + slack
 
     def ik(self, target: np.ndarray, seeds=(), restarts: int = 16,
-           rng: np.random.Generator | None = None) -> np.ndarray | None:
+           rng: np.random.Generator | None = None, accept=None) -> np.ndarray | None:
         """Joints putting the flange at `target` (4x4, world), or None. Seeds are tried first
-        (the answer is wrapped next to the first one), then `restarts` random starts."""
+        (the answer is wrapped next to the first one), then `restarts` random starts.
+        `accept(q)`: a solution it refuses (one in collision) sends the search on to the next start."""
         if not self.reachable(target):
             return None
         pos = [float(x) for x in target[:3, 3]]
@@ -153,7 +154,9 @@ class Robot:
                     break
                 dp, da = pose_error(self.fk(q), target)
                 if dp < IK_POS_TOL and da < IK_ANG_TOL:
-                    return q
+                    if accept is None or accept(q):
+                        return q
+                    break
         return None
 
     def _into_limits(self, q, ref) -> np.ndarray | None:

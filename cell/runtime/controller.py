@@ -87,12 +87,19 @@ def _error_summary(report: dict | None) -> dict | None:
             **{k: [round(b[k], 4) for b in errs] for k in ("centre_mm", "angle_deg", "length_mm")}}
 
 
+# The verdict on a perceived scene asks for deck within 3 mm of every ray (about the p95 of the
+# block-centre error under the D435 model, docs/perception.md): an estimate that closes or shifts
+# a joint gap of a few mm must not turn a falling ray into a standing one.
+ESTIMATE_MARGIN = 0.003
+
+
 def verify(scene: Scene) -> Verdict:
-    """The skyline verdict of a scene as it is (docs/reference.md §1.5)."""
+    """The skyline verdict of a scene as it is (docs/reference.md §1.5); on a perceived scene
+    with ESTIMATE_MARGIN around each ray."""
     from cell.sim_twin.world import FAST, World
     w = World(scene, FAST, full=False)
     try:
-        heights, counts = w.skyline()
+        heights, counts = w.skyline(ESTIMATE_MARGIN if scene.source == "perception" else 0.0)
     finally:
         w.close()
     return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights])

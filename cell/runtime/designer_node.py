@@ -47,15 +47,15 @@ class DesignerService:
             # The scripted designer's no-op is its last word (all placed, or it gave up): the
             # scene will not change by itself, so asking again until the step limit is idle time.
             return instruction_of(p, scene, step, "scripted", final=p is None)
+        # the controller lists the blocks whose moves were refused since the scene last changed
+        refused_ids = set(scene.meta.get("refused", ()))
+        refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
         if self.search is not None:
             from cell.designer.search import as_placement
-            a, info = self.search.step(scene, step)
+            a, info = self.search.step(scene, step, refused=refused)
             if step and info.get("replanned"):
                 self._log("info", f"re-design at step {step}: the scene is not the one predicted, "
                                   f"searched afresh ({info.get('sims', 0)} simulations)")
             tag = f"search-k{self.search.k}" + ("+scripted" if self.search.scripted else "")
             return instruction_of(as_placement(a), scene, step, f"{tag} ({info.get('source')})")
-        # the controller lists the blocks whose moves were refused since the scene last changed
-        refused_ids = set(scene.meta.get("refused", ()))
-        refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
         return instruction_of(self.designer.propose(scene, refused), scene, step, "policy")

@@ -340,3 +340,23 @@ def test_bench_motion_smoke(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     text = md.read_text()
     assert "motion low level" in text and "bench:search:motion:start" in text and "Plan checks per bridge" in text
+
+
+def test_a_block_the_cell_refused_is_not_asked_again_from_that_scene(model):
+    """The cell's planner refused the search's next move (it plans from the arm's real joints):
+    from the same scene the search designs afresh without moving that block, and from the next
+    scene the block is free again."""
+    s0 = headline_state(11)
+    with S.Search(model, k=4, budget_s=None, workers=0, seed=0, horizon=H, scripted=True) as srch:
+        a, _ = srch.step(s0, 0)
+        first = S.as_placement(a)
+        assert first is not None
+        b, info = srch.step(s0, 1, refused={first.index})
+        assert info["replanned"]
+        pl = S.as_placement(b)
+        assert pl is None or pl.index != first.index
+        assert srch.was_simulated(s0, b)
+        mid = s0.copy()
+        mid[-1] = 0.61                                        # the scene changed: nothing refused
+        c, _ = srch.step(mid, 2)
+        assert S.as_placement(c) is not None and S.as_placement(c).index == first.index

@@ -78,3 +78,26 @@ def test_limits_defaults_are_conservative():
     assert np.all(lim.max_vel <= math.pi) and np.all(lim.max_vel > 0)
     assert lim.max_acc.shape == (7,) and lim.max_jerk.shape == (7,)
     assert np.array_equal(lim.lower, JOINT_LIMITS[0])
+
+
+def test_a_refused_solution_sends_the_search_to_another_branch(robot):
+    """accept(q) False (a branch in collision) -> the next start: the answer is another
+    solution of the same pose, or None when every one is refused."""
+    moved = 0
+    for T in _targets(robot, 8, seed=2):
+        first = robot.ik(T, restarts=16)
+        if first is None:
+            continue
+        asked = []
+
+        def not_first(q, first=first):
+            asked.append(q)
+            return np.linalg.norm(q - first) > 0.3
+        other = robot.ik(T, restarts=16, accept=not_first)
+        assert asked and np.allclose(asked[0], first)
+        if other is not None:
+            moved += 1
+            dp, da = pose_error(robot.fk(other), T)
+            assert dp < IK_POS_TOL and da < IK_ANG_TOL and np.linalg.norm(other - first) > 0.3
+        assert robot.ik(T, restarts=4, accept=lambda q: False) is None
+    assert moved >= 3
