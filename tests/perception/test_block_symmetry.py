@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from cell.core.geometry import angle_between, block_angle, block_in_plane_angle
-from cell.core.scene import Block, Scene, make_scene, quat_to_matrix
+from cell.core.scene import Block, Scene, make_scene
 from cell.perception.blocks import KEPT_CONFIDENCE, _agrees_with_prior
 from cell.perception.compare import compare
 
