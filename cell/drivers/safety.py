@@ -22,7 +22,9 @@ In order (cheap first; the first failure refuses):
 2. start      — the first sample is where the arm is (with `current_q`);
 3. fence      — every sample's TCP (DH forward kinematics + the 172 mm TCP offset, robot base at
                 (0.7, 0.6, 0.005) in the table frame) and hand camera (the config's mount)
-                inside the cell config's fence box;
+                inside the cell config's fence box, then every link, the camera body and a held
+                block whole (their boxes in the planning model; in the collision stage for the
+                held block, which needs the scene);
 4. collision  — every sample collision-free in a planning copy of the twin's scene (arm, held
                 block, cliffs, blocks, table), the planner's `validate`;
 5. dry run    — the time-scaled trajectory executed by `TwinArm.execute` on a twin copy (the
@@ -298,17 +300,27 @@ class SafetyGate:
             x, y, z = p[i]
             return (f"the {what} leaves the fence at t={traj.t[i]:.2f} s: ({x:.3f}, {y:.3f}, {z:.3f}) m, "
                     f"{axis} {side} {bound:.2f}")
+        ck = self._fence_checker()            # then every link, the camera and a held block whole
+        for i, q in enumerate(traj.q):
+            why = ck.outside_fence(q)
+            if why:
+                return f"{why} at t={traj.t[i]:.2f} s"
         return None
 
-    def _checker_for(self, scene, twin):
-        from cell.planner.motion import CollisionChecker
-        from cell.planner.robot import Robot
+    def _fence_checker(self):
+        """The planning model the fence and collision checks share, its fence the config's."""
         if self._checker is None:
             from cell.core.xarm7 import mount_matrix
+            from cell.planner.motion import CollisionChecker
+            from cell.planner.robot import Robot
             self._robot = Robot(limits=self.limits)
             self._checker = CollisionChecker(self._robot)
             self._checker.mount_camera(mount_matrix(self.config.camera.hand_eye))
-        ch = self._checker
+        self._checker.fence = (self.fence_min, self.fence_max)
+        return self._checker
+
+    def _checker_for(self, scene, twin):
+        ch = self._fence_checker()
         ch.sync(scene)
         if twin is not None and getattr(twin, "held", None) is not None:
             p = twin.p

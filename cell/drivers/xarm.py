@@ -61,7 +61,10 @@ COMMAND_TIMEOUT = 0.5        # s: no reply within this is a stalled controller (
 RETRIES = 3                  # connection attempts
 BACKOFF = 0.5                # s, doubled after each failed attempt
 START_TOL = 0.02             # rad: a trajectory must start this close to the arm
-TRACK_TOL = 0.08             # rad: measured joints this far from every recent sample abort the motion
+# rad: measured joints this far from every recent sample abort the motion. Three times the worst
+# lag measured (`python -m cell.bench.tracking`: 0.0109 rad at full speed, 0.0034 at 0.3, on the
+# emulated arm; measure a real one with --ip before relying on it)
+TRACK_TOL = 0.035
 SETTLE_TOL = 0.002           # rad: the end of a trajectory is reached (blocks are released right after)
 SETTLE_MAX = 0.01            # rad: still this far after SETTLE_TIMEOUT: TRACKING
 SETTLE_TIMEOUT = 2.0         # s
@@ -167,12 +170,20 @@ def segments_of(msg, limits: Limits | None = None) -> list:
         raise XArmError(ErrorCode.BAD_TRAJECTORY, f"mode {msg.mode!r}: the real arm only runs motion")
     if not getattr(msg, "ok", True):
         raise XArmError(ErrorCode.BAD_TRAJECTORY, f"not planned: {msg.failure}")
-    whole = None
-    if len(getattr(msg, "qd", []) or []) != len(msg.t) or len(getattr(msg, "qdd", []) or []) != len(msg.t):
-        whole = trajectory_from_samples(msg.t, msg.q, limits)
     segs = getattr(msg, "segments", None) or [["motion", 0, len(msg.t) - 1, ""]]
-    return msg_to_segments(msg, whole.qd if whole is not None else None,
-                           whole.qdd if whole is not None else None, segs)
+    if len(getattr(msg, "qd", []) or []) == len(msg.t) and len(getattr(msg, "qdd", []) or []) == len(msg.t):
+        return msg_to_segments(msg, segments=segs)
+    # no velocities: each slice's from its own samples (a slice starts and ends at rest, and
+    # the next one repeats the joint sample it ends on: one derivation over the joins would
+    # divide by their zero interval)
+    t = np.asarray(msg.t, float)
+    q = np.asarray(msg.q, float).reshape(len(t), -1)
+    qd, qdd = np.zeros_like(q), np.zeros_like(q)
+    for _, a, b, _ in segs:
+        if a >= 0:
+            tr = trajectory_from_samples(t[a:b + 1], q[a:b + 1], limits)
+            qd[a:b + 1], qdd[a:b + 1] = tr.qd, tr.qdd
+    return msg_to_segments(msg, qd, qdd, segs)
 
 
 def play(arm, segments, stop=None) -> None:
@@ -219,7 +230,8 @@ def _sdk():
             def emit(self, record):           # debug: the driver reports what matters itself
                 target.debug("%s: %s", record.levelname, record.getMessage())
 
-        for lg in (sdk_log.logger, sdk_log.origin_logger):
+        # origin_logger arrived after 1.14.7 (the floor)
+        for lg in filter(None, (getattr(sdk_log, "logger", None), getattr(sdk_log, "origin_logger", None))):
             lg.handlers.clear()
             lg.addHandler(_Forward())
             lg.propagate = False
@@ -271,6 +283,7 @@ class XArmDriver(Arm):
         self.found: dict = {}                 # the safety settings the controller had at start-up
         self._lock = threading.RLock()        # one command sequence at a time
         self.last_stats: dict = {}
+        self._track_errs: list = []          # tracking errors read during the last servo stream
         self.on_step = None                   # callable(XArmState), ~20 Hz while moving (from the report)
 
     @classmethod
@@ -433,11 +446,15 @@ class XArmDriver(Arm):
     def _found_settings(self, api) -> dict:
         """The controller's safety settings now (the report, and a fresh reduced-mode query)."""
         code, reduced = api.get_reduced_mode()
+        # SDKs before 1.18 report neither the report's reduced-mode flag nor the fence flag as
+        # properties: the query above (and the fence call, which start-up checks) stand in
+        report = getattr(api, "is_reduced_mode", False)
         return dict(collision_sensitivity=int(api.collision_sensitivity or 0),
-                    reduced_mode=bool(api.is_reduced_mode or (code == 0 and reduced)),
-                    fence_mode=bool(api.is_fence_mode),
-                    reduced_tcp_speed=float(api.reduced_max_tcp_speed or 0.0),
-                    reduced_joint_speed=float(api.reduced_max_joint_speed or 0.0))
+                    reduced_mode=bool(report or (code == 0 and reduced)),
+                    fence_mode=bool(getattr(api, "is_fence_mode", False)),
+                    reduced_tcp_speed=float(getattr(api, "reduced_max_tcp_speed", 0.0) or 0.0),
+                    reduced_joint_speed=float(getattr(api, "reduced_max_joint_speed", 0.0) or 0.0),
+                    reduced_limits_known=hasattr(api, "reduced_max_tcp_speed") and hasattr(api, "reduced_max_joint_speed"))
 
     def _safety_settings(self, api):
         """Collision sensitivity, self-collision detection, fence, reduced mode: the cell's, or
@@ -454,7 +471,9 @@ class XArmDriver(Arm):
         reduced = self.reduced_mode or found["reduced_mode"]
         if reduced and not self.reduced_mode:
             log.info("reduced mode stays on (found on; the cell's setting is off)")
-        if reduced:
+        if reduced and found["reduced_mode"] and not found.get("reduced_limits_known", True):
+            log.info("reduced mode found on with limits this SDK cannot read: they stay as they are")
+        elif reduced:
             joint = float(np.max(self.limits.max_vel)) * self.speed * 1.25
             tcp = 250.0
             if found["reduced_mode"]:           # never faster than the reduced limits found
@@ -703,6 +722,7 @@ class XArmDriver(Arm):
         period = float(np.median(np.diff(traj.t))) if n > 1 else 0.01
         t0 = start = self.clock()
         late_max, slips, rtt_max, gap_min, sent = 0.0, 0, 0.0, math.inf, 0.0
+        self._track_errs = []
         for k in range(n):
             target = t0 + float(traj.t[k])
             self._wait_until(target)
@@ -725,7 +745,8 @@ class XArmDriver(Arm):
                 self._track(traj, k)
             self._step_hook(k)
         self.last_stats = dict(mode="servo", samples=n, period=period, start=start, duration=self.clock() - start,
-                               late_max=late_max, slips=slips, rtt_max=rtt_max, min_interval=gap_min)
+                               late_max=late_max, slips=slips, rtt_max=rtt_max, min_interval=gap_min,
+                               track_errors=list(self._track_errs))
 
     def _stream_online(self, traj: Trajectory):
         """Mode 6: the samples as targets of the controller's online planner (kept for comparison)."""
@@ -756,6 +777,7 @@ class XArmDriver(Arm):
             raise self._failure("get_servo_angle", code, float(traj.t[k]))
         window = traj.q[max(0, k - 15): k + 1]
         err = float(np.min(np.max(np.abs(window - np.asarray(q)), axis=1)))
+        self._track_errs.append(err)
         if err > TRACK_TOL:
             self._halt()
             self.error, self.error_detail = ErrorCode.TRACKING, f"{err:.3f} rad off at t={traj.t[k]:.2f} s"

@@ -78,6 +78,7 @@ HAND_LINKS = ("left_finger", "right_finger")     # may touch the held block
 # the D435 on the hand: 90 x 25 x 25 mm (Intel's datasheet), its body behind the lens, in the
 # camera frame (x along the long side); collision-checked against the scene and kept in the fence
 CAMERA_HALF = (0.045, 0.0125, 0.0125)
+FENCE_TOL = 0.005          # m: PyBullet's AABBs carry a few mm of collision margin
 CAMERA_CENTRE = (0.0, 0.0, -0.0125)
 
 
@@ -181,19 +182,23 @@ class CollisionChecker:
         self.checks += 1
         p, body = self.p, self.body
         p.resetJointStatesMultiDof(body, self.robot.arm_joints, [[float(v)] for v in q])  # 1 call, ~9 us
+        boxes = {link: p.getAABB(body, link) for link in self.links}     # the fence and self-collision
         if self.fence is not None:
             # PyBullet's forward kinematics (~3 us) rather than robot.tcp_pose (~40 us, numpy);
             # the two agree to 1e-6 m (test_fence_check_uses_the_same_tcp_as_the_robot_model)
             tcp = self.tcp_position()
             if np.any(tcp < self.fence[0]) or np.any(tcp > self.fence[1]):
                 return "fence: the TCP at " + str(np.round(tcp, 3).tolist())
+            for link, box in boxes.items():      # every link whole, not only the TCP
+                if link >= 0 and self._outside(box):
+                    return f"fence: link {link} reaches {self._outside(box)}"
         if self.camera is not None or self.held is not None:      # the flange once for both
             fpos, fquat = p.getLinkState(body, self.robot.flange, computeForwardKinematics=True)[4:6]
         if self.camera is not None:
             cpos, cquat = p.multiplyTransforms(fpos, fquat, *self._camera_pq)
             p.resetBasePositionAndOrientation(self.camera, cpos, cquat)
-            if self.fence is not None and (np.any(np.asarray(cpos) < self.fence[0]) or np.any(np.asarray(cpos) > self.fence[1])):
-                return "fence: the camera at " + str(np.round(cpos, 3).tolist())
+            if self.fence is not None and self._outside(p.getAABB(self.camera)):
+                return f"fence: the camera reaches {self._outside(p.getAABB(self.camera))}"
         held = None
         if self.held is not None:
             held = self.w.blocks[self.held]
@@ -201,6 +206,8 @@ class CollisionChecker:
             p.resetBasePositionAndOrientation(held, bpos, bquat)
             resting = any(np.linalg.norm(np.subtract(bpos, r)) < self.rest_radius for r in self._rest_at)
             limit = -self.held_tol if resting else self.held_clearance
+            if self.fence is not None and self._outside(p.getAABB(held)):
+                return f"fence: the held block reaches {self._outside(p.getAABB(held))}"
         p.performCollisionDetection()
         for c in p.getContactPoints(bodyA=body):
             if c[8] < -self.robot_margin:
@@ -213,7 +220,36 @@ class CollisionChecker:
             for c in p.getContactPoints(bodyA=self.camera):
                 if c[2] != body and c[8] < -self.robot_margin:
                     return f"camera vs body {c[2]}"
-        return self._self_collision()
+        return self._self_collision(boxes)
+
+    def outside_fence(self, q) -> str | None:
+        """Which part of the arm at q (a link, the camera, the held block) leaves the fence,
+        else None: the fence half of `collision`, for the safety gate."""
+        p, body = self.p, self.body
+        p.resetJointStatesMultiDof(body, self.robot.arm_joints, [[float(v)] for v in q])
+        for link in self.links:
+            if link >= 0 and self._outside(p.getAABB(body, link)):
+                return f"link {link} reaches {self._outside(p.getAABB(body, link))}"
+        fpos, fquat = p.getLinkState(body, self.robot.flange, computeForwardKinematics=True)[4:6]
+        for name, thing, pq in (("the camera", self.camera, self._camera_pq),
+                                ("the held block", None if self.held is None else self.w.blocks[self.held], self._held_pq)):
+            if thing is not None:
+                p.resetBasePositionAndOrientation(thing, *p.multiplyTransforms(fpos, fquat, *pq))
+                if self._outside(p.getAABB(thing)):
+                    return f"{name} reaches {self._outside(p.getAABB(thing))}"
+        return None
+
+    def _outside(self, box) -> str | None:
+        """Where an axis-aligned box (lo, hi) leaves the fence, else None. The fence's floor is
+        the table: a box may touch it (fingers at a grasp, a block set down) but not go through."""
+        lo, hi = np.asarray(box[0]), np.asarray(box[1])
+        f_lo, f_hi = self.fence[0] - FENCE_TOL, self.fence[1] + FENCE_TOL
+        for j in range(3):
+            if lo[j] < f_lo[j]:
+                return f"{'xyz'[j]} {lo[j]:.3f} m, below {self.fence[0][j]:.2f}"
+            if hi[j] > f_hi[j]:
+                return f"{'xyz'[j]} {hi[j]:.3f} m, above {self.fence[1][j]:.2f}"
+        return None
 
     def tcp_position(self) -> np.ndarray:
         """World TCP position of the arm as last set in the planning world."""
@@ -222,9 +258,8 @@ class CollisionChecker:
         d = TCP_OFFSET                       # along the flange's z axis
         return np.array([fx + d * 2 * (x * z + w * y), fy + d * 2 * (y * z - w * x), fz + d * (1 - 2 * (x * x + y * y))])
 
-    def _self_collision(self) -> str | None:
+    def _self_collision(self, boxes) -> str | None:
         p, body = self.p, self.body
-        boxes = {link: p.getAABB(body, link) for link in self.links}
         for a, b in self.self_pairs:
             (alo, ahi), (blo, bhi) = boxes[a], boxes[b]
             if (alo[0] > bhi[0] or blo[0] > ahi[0] or alo[1] > bhi[1] or blo[1] > ahi[1]

@@ -44,10 +44,11 @@ def test_a_valid_plan_through_a_message_passes(gate):
     segs = [Segment("fetch", fetch, None), Segment("close", None, "close"), Segment("transfer", transfer, None),
             Segment("release", None, "open"), Segment("home", home, None)]
     msg = plan_to_msg(PlanResult(True, segments=segs), step=0, planning_s=0.0)
-    # no qd / qdd: the driver derives them (one motion: a multi-segment message repeats the
-    # joint sample at each join, a zero interval that trajectory_from_samples divides by)
+    # no qd / qdd: the driver derives them, slice by slice (a multi-segment message repeats
+    # the joint sample at each join)
     bare = TrajectoryMsg(t=list(fetch.t), q=fetch.q.tolist(), rate=100.0)
-    for m in (msg, bare):
+    bare_segments = TrajectoryMsg(t=msg.t, q=msg.q, rate=msg.rate, segments=msg.segments)
+    for m in (msg, bare, bare_segments):
         played = segments_of(m, gate.limits)
         assert gate.check_segments(played).ok
         for seg in played:

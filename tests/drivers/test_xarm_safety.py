@@ -58,6 +58,32 @@ def test_refuses_a_trajectory_outside_the_fence(home, scene):
     assert res.trajectory is None
 
 
+def test_refuses_a_trajectory_whose_elbow_leaves_the_fence_with_the_tcp_inside(home, scene):
+    """Every link is fenced, not only the TCP: a ceiling below the highest link at home, above
+    the TCP and the camera all along the path, is refused naming the link."""
+    import copy
+
+    from cell.core.config import load_config
+    from cell.core.xarm7 import mount_matrix
+    from cell.drivers.safety import camera_positions
+    from cell.planner.motion import CollisionChecker
+    from cell.planner.robot import Robot
+    traj = _path(home, SWING)
+    cfg = copy.deepcopy(load_config())
+    top = max(tcp_positions(traj.q)[:, 2].max(), camera_positions(traj.q, mount_matrix(cfg.camera.hand_eye))[:, 2].max())
+    robot = Robot()
+    ck = CollisionChecker(robot)
+    ck.collision(home)
+    link_top = max(robot.p.getAABB(robot.body, link)[1][2] for link in ck.links if link >= 0)
+    robot.world.close()
+    assert link_top > top + 0.05
+    cfg.fence.max = [cfg.fence.max[0], cfg.fence.max[1], top + 0.02]
+    gate = SafetyGate(cfg, yes=True, scene=scene)
+    res = gate.check(traj)
+    assert not res.ok and res.reason.startswith("fence: link") and "above" in res.reason, res.reason
+    gate.close()
+
+
 def test_refuses_a_trajectory_over_the_velocity_limit(home, scene):
     traj = _path(home, SWING)
     traj.qd[len(traj) // 2, 0] = 2.5

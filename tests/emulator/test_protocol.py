@@ -11,7 +11,10 @@ from cell.emulator.recording import Recording
 
 
 def test_reports_parse_with_the_sdks_own_structures():
-    from xarm.x3.report import _Report30001DataStructure, _Report30002DataStructure
+    report = pytest.importorskip("xarm.x3.report")
+    if not hasattr(report, "_Report30001DataStructure"):
+        pytest.skip("this SDK (before 1.18) has no report structures to parse with")
+    _Report30001DataStructure, _Report30002DataStructure = report._Report30001DataStructure, report._Report30002DataStructure
     q = [0.1, -0.2, 0.3, 1.4, -0.5, 0.6, -0.7]
     for size, cls in ((P.RICH_SIZE, _Report30002DataStructure), (P.NORMAL_SIZE, _Report30001DataStructure)):
         assert size == len(cls())                      # 587 and 145 bytes, as the SDK defines them

@@ -92,7 +92,7 @@ def test_named_failures_for_start_and_goal(planner, simple_scene):
 
 def test_fence_check_uses_the_same_tcp_as_the_robot_model(planner, simple_scene):
     """The fence is checked on PyBullet's forward kinematics; it must be the robot model's TCP,
-    and a configuration whose TCP leaves the fence is refused, one inside it is not."""
+    and a configuration whose TCP leaves the fence is refused, one wholly inside it is not."""
     ck, robot = planner.checker, planner.robot
     ck.sync(simple_scene)
     rng = np.random.default_rng(3)
@@ -104,7 +104,13 @@ def test_fence_check_uses_the_same_tcp_as_the_robot_model(planner, simple_scene)
     tcp = robot.tcp_pose(home)[:3, 3]
     old = ck.fence
     try:
-        ck.fence = (tcp - 0.05, tcp + 0.05)
+        ck.collision(home)                    # a fence just around the whole arm (every link is fenced)
+        boxes = [robot.p.getAABB(robot.body, link) for link in ck.links if link >= 0]
+        if ck.camera is not None:
+            boxes.append(robot.p.getAABB(ck.camera))
+        lo = np.minimum(np.min([b[0] for b in boxes], axis=0), tcp) - 0.01
+        hi = np.maximum(np.max([b[1] for b in boxes], axis=0), tcp) + 0.01
+        ck.fence = (lo, hi)
         assert ck.collision(home) is None
         ck.fence = (tcp + 0.01, tcp + 0.5)
         assert (ck.collision(home) or "").startswith("fence")
