@@ -31,7 +31,9 @@ class BuildResult:
     def summary(self) -> str:
         r = self.report
         head = ("bridge built and verified" if r.verified else
-                f"fault: {r.fault}" if r.fault else "finished, bridge not verified")
+                f"fault: {r.fault}" if r.fault else
+                "finished, bridge not verified: the designer has nothing left to place" if r.nothing_left else
+                "finished, bridge not verified")
         out = (f"{head}: {r.steps} design steps, {r.moves} moves, {r.plan_failures} failed plans, "
                f"{r.elapsed:.1f} s")
         if self.recording:

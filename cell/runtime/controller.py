@@ -75,6 +75,7 @@ class Report:
     final_verdict: Verdict | None = None           # the verifier's last word on final_scene
     truth_verified: bool | None = None             # the same test on the truth, where one exists
     scans: list = field(default_factory=list)      # per scan: step, views, seconds, perception error
+    nothing_left: bool = False                     # ended on the designer's no-op, the bridge not standing
 
 
 def _error_summary(report: dict | None) -> dict | None:
@@ -281,12 +282,13 @@ class Controller:
                                                                              source=scan.source))
                 rep.stages.append((Stage.DESIGN.value, step, time.monotonic() - ts))
                 self.bus.publish(INSTRUCTION, ins)
-                if ins.done and ins.final:     # the designer has nothing further to try
-                    self._enter(Stage.FAILED, step, t0, f"no bridge: the designer has nothing further to try "
+                if ins.done:
+                    # the designer's no-op on a bridge that does not stand: nothing moves, so the
+                    # scene it would be asked about next is this one, and so would its answer
+                    rep.nothing_left = True
+                    self._enter(Stage.FAILED, step, t0, f"no bridge: the designer has nothing left to place "
                                                         f"after {step} design steps")
                     break
-                if ins.done:      # the designer's no-op: nothing moves, the step counts
-                    continue
                 self._enter(Stage.PLAN, step, t0, f"block {ins.block_id} -> y {ins.y:.3f} z {ins.z:.3f}")
                 ts = time.monotonic()
                 traj = self._request(Stage.PLAN, "rpc/plan", ins)
