@@ -55,6 +55,7 @@ CASES = [
     _c("build", "--frobnicate", "an unknown flag"),
     _c("build", "--seed abc", "a number that is not one"),
     _c("build", "--seed -1", "a negative seed"),
+    _c("build", "--twin --step --yes", "approve each move and never ask, together"),
     _c("build", "--n 0", "blocks out of range"),
     _c("build", "--gap-min nan", "a NaN gap"),
     _c("build", "--blocks 0.2,0.2 --gap 1e400", "a gap of 1e400 (inf)"),
@@ -193,6 +194,10 @@ CASES = [
     _c("emulate", "xarm --port 40502 --record a-file/e.json", "a record file that cannot be written"),
     _c("emulate", "xarm --port 40502 --scene not-json.json", "a scene file that is not JSON"),
     # -- arm --------------------------------------------------------------------------------
+    _c("doctor", "--ip not_an_address", "an address that is not an address"),
+    _c("doctor", "--ip 300.1.2.3", "an address out of range"),
+    _c("doctor", "--camera webcam", "a camera that is no source"),
+    _c("doctor", "--speed 2", "a flag it does not have"),
     _c("arm", "", "no action"),
     _c("arm", "clear", "no address"),
     _c("arm", "clear --ip not_an_address", "an address that is not an address"),

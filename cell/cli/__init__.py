@@ -22,6 +22,7 @@ VERBS = {
     "scan": "estimate the scene from camera frames",
     "calibrate": "eye-in-hand calibration from arm poses and marker views",
     "emulate": "run an emulated xArm controller backed by the twin",
+    "doctor": "check the cell before a run: config, arm, camera, calibration, policy, bus, disk",
     "arm": "the xArm controller's pending codes: `cell arm clear --ip IP` clears them (after a check)",
     "serve": "run one cell component alone on the bus",
     "bench": "benchmarks: env, plan, bus, perception",

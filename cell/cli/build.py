@@ -4,6 +4,7 @@ Exit codes: 0 built and verified, 1 finished but not verified, 2 bad input, 3 fa
 """
 from __future__ import annotations
 
+import math
 import os
 
 from cell.cli.common import add_bus_args, add_task_args, bus_from_args, scene_from_args
@@ -53,6 +54,25 @@ def _check_camera(args):
             raise UsageError(f"--camera {cam}: no such file")
 
 
+ANSWERS = {"y": "yes", "yes": "yes", "s": "skip", "skip": "skip", "t": "stop", "stop": "stop", "q": "stop"}
+
+
+def ask_operator(step, ins, traj, dry_run: str, input_fn=input) -> str:
+    """--step: one planned move on stdout, the answer from stdin (no answer: stop)."""
+    segs = [name for name, *_ in (traj.segments or [])]
+    dur = traj.t[-1] if traj.t else 0.0
+    print(f"step {step}: block {ins.block_id} -> y {ins.y:.3f} z {ins.z:.3f} theta {math.degrees(ins.theta):.0f} deg; "
+          f"{dur:.1f} s of motion ({', '.join(segs) or 'one motion'}); the twin's dry run: {dry_run}", flush=True)
+    while True:
+        try:
+            a = input_fn("run it? [y]es / [s]kip (ask the designer again) / s[t]op: ").strip().lower()
+        except EOFError:
+            return "stop"
+        if a in ANSWERS:
+            return ANSWERS[a]
+        print("answer y, s or t", flush=True)
+
+
 DESIGNER_NOTE = dict(
     search="search K={k} in the twin, anchored on the policy's rollout and the scripted plan",
     policy="the learned policy (K={k}; K=1 is the paper's open loop)",
@@ -95,6 +115,8 @@ def run(args) -> int:
     from cell.cli.common import check_inputs
     check_inputs(args, outputs=("out", "png", "video"))    # bus flags, --config, --ip, outputs
     _check_camera(args)
+    if args.step and args.yes:
+        raise UsageError("--step and --yes: one asks the operator before each move, the other never asks")
     scene = scene_from_args(args)
     from cell.core.tasks import cannot_span
     why = cannot_span(scene.lengths, scene.gap)
@@ -109,7 +131,8 @@ def run(args) -> int:
     opts = from_flags(BuildOptions, args, policy=default_policy(args.policy), arm=args.arm or "twin",
                       seed=args.seed, designer=designer, serve_local=local,
                       config=load_config(args.config) if args.config else None,
-                      search=1 if designer == "scripted" else args.search)
+                      search=1 if designer == "scripted" else args.search,
+                      approve=ask_operator if args.step else None)
     result = run_build(scene, opts, bus=bus_from_args(args))
     if result.report.fault:
         from cell.core.errors import Fault

@@ -97,7 +97,9 @@ def run(args) -> int:
     if args.config:
         # the camera it was made with: a build refuses a camera whose intrinsics differ
         intrinsics = dict(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, width=K.width, height=K.height)
-        write_hand_eye(args.config, {**rep, "source": source, "intrinsics": intrinsics})
+        import datetime
+        made = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        write_hand_eye(args.config, {**rep, "source": source, "intrinsics": intrinsics, "calibrated_at": made})
         out["config"] = args.config
     if args.json:
         print(json.dumps({**out, "per_view": info["per_view"]}))

@@ -99,6 +99,7 @@ class HandEyeConfig:
     residual_rotation_deg_rms: float = 0.0
     residual_rotation_deg_max: float = 0.0
     intrinsics: dict = field(default_factory=dict)   # the calibrated camera's: fx fy cx cy width height
+    calibrated_at: str = ""             # ISO time `cell calibrate` wrote it (cell doctor reports its age)
 
     @property
     def calibrated(self) -> bool:

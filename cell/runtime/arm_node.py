@@ -19,7 +19,7 @@ import time
 
 from cell.core.errors import Fault
 from cell.core.messages import SCENE, STATUS, SceneMsg, Status, TrajectoryMsg
-from cell.runtime.rpc import RPC_EXECUTE
+from cell.runtime.rpc import RPC_DRY_RUN, RPC_EXECUTE
 
 
 class ArmNode:
@@ -33,6 +33,7 @@ class ArmNode:
             bus.subscribe(SCENE, self._on_scene)     # the twin takes each scene the camera saw
             bus.subscribe(STATUS, self._on_status)   # the build's abort: a controlled stop
         bus.serve(RPC_EXECUTE, self.execute)
+        bus.serve(RPC_DRY_RUN, self.dry_run)
 
     def _on_scene(self, msg: SceneMsg, key):
         """With a real arm the twin (the gate's dry run) holds the scene as last scanned."""
@@ -86,6 +87,18 @@ class ArmNode:
                     return Status(stage="execute_failed", step=traj.step, elapsed=time.monotonic() - t0,
                                   detail=res.why)
             return Status(stage="executed", step=traj.step, elapsed=time.monotonic() - t0)
+
+    def dry_run(self, traj: TrajectoryMsg) -> Status:
+        """The whole pick-and-place played in the twin and put back, for an operator to judge
+        before it runs (`cell build --step`): stage "dry_run", detail "ok" or why it fails."""
+        twin = self.twin
+        if twin.arm is None or traj.mode == "teleport":
+            return Status(stage="dry_run", step=traj.step, detail="n/a (the teleport low level has no arm to play it)")
+        with twin.lock:
+            t0 = time.monotonic()
+            why = self._dry_run_whole(traj)
+        return Status(stage="dry_run", step=traj.step, elapsed=time.monotonic() - t0,
+                      detail="ok" if why is None else f"fails: {why}")
 
     def _execute_hw(self, traj: TrajectoryMsg) -> Status:
         from cell.drivers.base import DriverError

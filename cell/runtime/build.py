@@ -32,6 +32,7 @@ class BuildResult:
         r = self.report
         head = ("bridge built and verified" if r.verified else
                 f"fault: {r.fault}" if r.fault else
+                "stopped by the operator, bridge not verified" if r.stopped else
                 "finished, bridge not verified: the designer has nothing left to place" if r.nothing_left else
                 "finished, bridge not verified")
         out = (f"{head}: {r.steps} design steps, {r.moves} moves, {r.plan_failures} failed plans, "
@@ -123,6 +124,10 @@ class BuildOptions:
     yes: bool = field(default=False, metadata=flag(
         "--yes", action="store_true", help="do not ask the operator to confirm motion on hardware"))
     speed: float = field(default=0.3, metadata=flag("--speed", type=float, help="speed scale on hardware (0-1]"))
+    step: bool = field(default=False, metadata=flag(
+        "--step", action="store_true", help="show each planned move (with the twin's dry run of it) and wait "
+        "for the operator: yes, skip it (the designer is asked again) or stop"))
+    approve: object = None                 # --step's prompt: (step, ins, traj, dry run) -> yes | skip | stop
     config: object = None                  # CellConfig (None: the packaged one)
     serve_local: tuple = ("designer", "planner", "twin")   # the rest are served elsewhere on the bus
     camera: str | None = field(default=None, metadata=flag(
@@ -212,7 +217,7 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
         if o.video and "twin" in o.serve_local:
             twin.start_video(o.video)
         ctl = Controller(bus, display=o.display, max_steps=o.max_steps, scanner=scanner,
-                         speed=o.speed if o.arm == "xarm" else None)
+                         speed=o.speed if o.arm == "xarm" else None, approve=o.approve)
         report = ctl.run()
         if o.video and "twin" in o.serve_local:
             twin.stop_video()

@@ -44,9 +44,9 @@ from cell.core.messages import (
     TRAJECTORY,
     VERDICT,
 )
-from cell.runtime.rpc import RPC_EXECUTE, RPC_SCAN
+from cell.runtime.rpc import RPC_DRY_RUN, RPC_EXECUTE, RPC_SCAN
 
-RPCS = (RPC_SCAN, RPC_CAPTURE, RPC_PLAN, RPC_PLAN_VIEW, RPC_DESIGN, RPC_EXECUTE)
+RPCS = (RPC_SCAN, RPC_CAPTURE, RPC_PLAN, RPC_PLAN_VIEW, RPC_DESIGN, RPC_EXECUTE, RPC_DRY_RUN)
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ ROLES = {
     "designer": Role(serves=(RPC_DESIGN,), publishes=(LOG,), subscribes=(ESTOP,)),
     "planner": Role(serves=(RPC_PLAN, RPC_PLAN_VIEW), publishes=(LOG,), subscribes=(SCENE, ESTOP)),
     # `cell serve twin` also runs the twin's hand camera (rpc/capture, camera/frames)
-    "twin": Role(serves=(RPC_EXECUTE, RPC_SCAN, RPC_CAPTURE), publishes=(ARM_STATE, FRAMES, LOG),
+    "twin": Role(serves=(RPC_EXECUTE, RPC_DRY_RUN, RPC_SCAN, RPC_CAPTURE), publishes=(ARM_STATE, FRAMES, LOG),
                  subscribes=(ESTOP, SCENE)),
     "camera": Role(serves=(RPC_CAPTURE,), publishes=(FRAMES, LOG), subscribes=(ESTOP,)),
     "recorder": Role(subscribes=("**",), alive=False),

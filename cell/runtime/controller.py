@@ -76,6 +76,8 @@ class Report:
     truth_verified: bool | None = None             # the same test on the truth, where one exists
     scans: list = field(default_factory=list)      # per scan: step, views, seconds, perception error
     nothing_left: bool = False                     # ended on the designer's no-op, the bridge not standing
+    answers: list = field(default_factory=list)    # --step: (step, block id, answer) per planned move
+    stopped: bool = False                          # --step: the operator stopped the build
 
 
 def _error_summary(report: dict | None) -> dict | None:
@@ -108,8 +110,11 @@ def verify(scene: Scene) -> Verdict:
 
 class Controller:
     def __init__(self, bus, required=("designer", "planner", "twin"), max_steps: int = MAX_STEPS,
-                 display=None, timeouts=None, scanner=None, speed: float | None = None):
+                 display=None, timeouts=None, scanner=None, speed: float | None = None, approve=None):
         self.bus = bus
+        # --step: approve(step, instruction, trajectory, dry_run_detail) -> "yes" | "skip" | "stop",
+        # asked before each planned move runs
+        self.approve = approve
         # the arm's speed scale (the safety gate's; None: unknown, the execute budget assumes 1 and
         # waits while the arm still reports motion); an explicit timeouts[EXECUTE] replaces the budget
         self.speed = speed
@@ -134,6 +139,20 @@ class Controller:
         bus.subscribe(ESTOP, self._on_estop)
         bus.subscribe(ARM_STATE, self._on_arm_state)
         bus.declare_alive("controller")
+
+    def _ask(self, step: int, ins, traj, rep: Report) -> str:
+        """The operator's answer to one planned move, after the twin's dry run of it; the answer
+        goes into the recording (the log) and the report."""
+        from cell.runtime.rpc import RPC_DRY_RUN
+        dry = self._request(Stage.PLAN, RPC_DRY_RUN, traj)
+        answer = self.approve(step, ins, traj, dry.detail)
+        if answer not in ("yes", "skip", "stop"):
+            answer = "stop"                        # anything else is no approval
+        rep.answers.append((step, ins.block_id, answer))
+        self.bus.publish("log", LogMsg(level="info", source="operator",
+                                       text=f"step {step}: {answer} (block {ins.block_id} -> y {ins.y:.3f} "
+                                            f"z {ins.z:.3f}; the twin's dry run: {dry.detail})"))
+        return answer
 
     # -- events from the bus ---------------------------------------------------------------------
     def _on_alive(self, component, alive):
@@ -300,6 +319,15 @@ class Controller:
                                                    f"asking the designer again", source="controller"))
                     continue
                 self.bus.publish(TRAJECTORY, traj)
+                if self.approve is not None:
+                    answer = self._ask(step, ins, traj, rep)
+                    if answer == "skip":            # the designer is asked again, this block aside
+                        refused.append(ins.block_id)
+                        continue
+                    if answer == "stop":
+                        rep.stopped = True
+                        self._enter(Stage.FAILED, step, t0, f"stopped by the operator at step {step}")
+                        break
                 self._enter(Stage.EXECUTE, step, t0)
                 ts = time.monotonic()
                 done = self._request(Stage.EXECUTE, "rpc/execute", traj)

@@ -17,6 +17,7 @@ from cell.core.scene import Scene
 from cell.designer.spec import Placement
 
 RPC_SCAN, RPC_EXECUTE = "rpc/scan", "rpc/execute"
+RPC_DRY_RUN = "rpc/dry_run"          # a pick-and-place played in the twin and put back (cell build --step)
 RPC_DESIGN, RPC_PLAN = "rpc/design", "rpc/plan"
 COMPONENTS = ("designer", "planner", "twin")
 

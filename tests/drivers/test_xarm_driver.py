@@ -262,8 +262,8 @@ def test_pick_and_place_through_the_real_sdk_with_the_twin_following(emulator):
     from cell.drivers.twin import TwinArm
     from cell.planner.pick_place import PickPlacePlanner
     cfg = load_config()
-    cfg.fence.min, cfg.fence.max = [0.0, -0.5, -0.05], [2.0, 1.7, 1.5]   # the planner ignores the fence:
-    # its RRT home path left the default one (TCP x 0.397 < 0.40, z up to 1.035 > 0.90) in runs here
+    cfg.fence.min, cfg.fence.max = [0.0, -0.5, -0.05], [2.0, 1.7, 1.5]   # a bare PickPlacePlanner has no
+    # fence (MotionPlanner sets the config's): its RRT home path can leave the default one
     scene = make_scene([0.2, 0.2, 0.2], gap=0.6)
     planner = PickPlacePlanner(seed=0)
     home = planner.robot.home_q()
