@@ -55,6 +55,8 @@ def run(args) -> int:
     modes = ["perception", "ground_truth"] if args.paired else ["ground_truth" if args.ground_truth else "perception"]
     rows = {m: [] for m in modes}
     out = {}
+    from cell.core.progress import Progress
+    bar = Progress("bench builds", args.episodes * len(modes), "builds")
     for k in range(args.episodes):
         scene = task_from_seed(EVAL_SEED_BASE + args.seed + k, cfg)
         for mode in modes:
@@ -72,6 +74,7 @@ def run(args) -> int:
                 seconds=time.perf_counter() - t0, moves=r.report.moves, failed_plans=r.report.plan_failures,
                 rays_missed=missed, fault=r.report.fault, scans=r.report.scans,
                 execute_s=[sec for st, _, sec in r.report.stages if st == "execute"]))
+            bar.update()
             if not args.json:
                 why = f", {missed} rays without a deck above them" if missed else ""
                 fault = f", fault: {r.report.fault}" if r.report.fault else ""
@@ -82,6 +85,7 @@ def run(args) -> int:
         if args.report:
             with open(args.report, "w") as f:
                 json.dump(out, f, indent=1)
+    bar.close()
     if args.paired and not args.json:
         _print_paired(out)
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}))

@@ -115,6 +115,11 @@ def run(args) -> int:
     from cell.cli.common import check_inputs
     check_inputs(args, outputs=("out", "png", "video"))    # bus flags, --config, --ip, outputs
     _check_camera(args)
+    if args.live is not None:          # before anything starts: a port in use is a bad input
+        from cell.cli.common import check_address
+        from cell.runtime.live import check_port
+        check_address(args.live_host, "--live-host")
+        check_port(args.live_host, args.live)
     if args.step and args.yes:
         raise UsageError("--step and --yes: one asks the operator before each move, the other never asks")
     scene = scene_from_args(args)

@@ -40,6 +40,7 @@ def add_args(p):
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
     p.add_argument("--report", metavar="FILE", help="write the JSON report here (default: none)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar on stderr (also CELL_NO_PROGRESS=1)")
     p.add_argument("--png", help="PNG grid of final structures")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
@@ -88,8 +89,10 @@ def run(args) -> int:
     from cell.planner.repair import repair_radius
     from cell.sim_twin.world import PUSH_DT
     sigma = 10.0 if args.low_level in ("motion", "clearance") else 0.0
-    with VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
-                release_sigma=sigma, repair=repair) as venv:
+    from cell.core.progress import Progress
+    bar = Progress("eval", args.episodes, "episodes", enabled=False if args.quiet else None)
+    with bar, VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
+                     release_sigma=sigma, repair=repair) as venv:
         for k, n in enumerate(ns):
             cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
@@ -97,10 +100,11 @@ def run(args) -> int:
             if args.search > 1:   # counts a bridge at the first step it stands, as a build does
                 from cell.trainer.evaluate import evaluate_search
                 r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
-                                    budget_s=args.budget, keep_final=bool(args.png), feasible=feasible)
+                                    budget_s=args.budget, keep_final=bool(args.png), feasible=feasible,
+                                    progress=bar)
             else:
                 r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
-                                 sample=args.sample, on_refusal=args.on_refusal)
+                                 sample=args.sample, on_refusal=args.on_refusal, progress=bar)
                 refusals.update(r["refusals"])
                 endings.update(r["endings"])
             results += r["outcomes"]

@@ -135,9 +135,12 @@ def run(args) -> int:
     with VecEnv(min(args.envs, args.episodes), args.workers or os.cpu_count(), tasks, seed=args.seed,
                 low_level=low, release_sigma=0.0 if low == "teleport" else 10.0) as venv:
         venv.seed(2 * 10 ** 6 + args.seed)        # streams apart from training's and evaluation's
+        from cell.core.progress import Progress
+        bar = Progress("imitate", cfg.rounds, "rounds")
         for _ in range(cfg.rounds):
             r = im.round(venv)
             history.append(r)
+            bar.update(extra=f"nll {r['nll']:.2f}")
             if args.teacher == "samples":
                 what = (f"argmax stands {r['greedy_success']:.3f}, samples found {r['found_by_samples']} more "
                         f"({r['won_by_one_sample']} won by one sample only) "
@@ -149,6 +152,7 @@ def run(args) -> int:
                   f"({r['collect_s']:.0f} + {r['fit_s']:.0f} s)", file=sys.stderr, flush=True)
             if args.keep_rounds:                   # each round's policy, to choose among them
                 save(Path(args.out) / "rounds" / f"round-{r['round']}")
+        bar.close()
     save(Path(args.out))
     print(f"imitate: {len(history)} rounds in {time.time() - t0:.0f} s; policy {args.out}")
     return 0

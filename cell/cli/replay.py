@@ -15,6 +15,10 @@ def add_args(p):
                         "compare the final block positions with the recorded ones")
     p.add_argument("--limit", type=int, default=200, help="timeline lines to print (default 200; 0: none)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
+    p.add_argument("--live", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the recording to the Foxglove app at its recorded pace (WebSocket, default 8765)")
+    p.add_argument("--live-host", default="127.0.0.1", metavar="ADDR", help="the address --live listens on")
+    p.add_argument("--speed", type=float, default=1.0, help="with --live: playback speed (default 1)")
 
 
 def run(args) -> int:
@@ -24,6 +28,8 @@ def run(args) -> int:
     if not rec.channels:
         raise UsageError(f"replay: {args.file} holds no readable messages"
                          + (f" ({rec.problem})" if rec.problem else ""))
+    if args.live is not None:
+        return _live(args)
     s = summary(rec)
     events = timeline(rec)
     if rec.problem:
@@ -81,3 +87,23 @@ def _print_perception(p: dict):
         print(f"  all {tot['compared']} compared scan(s): centre {_mm(tot['centre_mm'], 'median', 'p95', 'mm')}, "
               f"angle {_mm(tot['angle_deg'], 'median', 'p95', 'deg')}, "
               f"length {_mm(tot['length_mm'], 'median', 'p95', 'mm')}, {tot['missing']} missing block(s)")
+
+
+def _live(args) -> int:
+    import math
+
+    from cell.cli.common import check_address
+    from cell.runtime.live import LiveView, check_port
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise UsageError(f"--speed: a positive number, got {args.speed}")
+    check_address(args.live_host, "--live-host")
+    check_port(args.live_host, args.live)
+    view = LiveView(args.live, args.live_host)
+    print(f"replay: serving {args.file} on ws://{args.live_host}:{view.port} (Foxglove: open a connection "
+          f"there; layout docs/foxglove-layout.json); Ctrl-C stops", flush=True)
+    try:
+        n = view.play(args.file, args.speed)
+    finally:
+        view.close()
+    print(f"replay: {n} messages served")
+    return 0

@@ -240,6 +240,8 @@ def run(args) -> int:
     # A second Ctrl-C aborts at once and keeps the last periodic checkpoint untouched.
     stop = _StopFlag()
     clean = True
+    from cell.core.progress import Progress
+    bar = Progress("train", cfg.total_steps, "steps", enabled=False if args.quiet else None, start=start_steps)
     try:
         while trainer.env_steps < cfg.total_steps and not stop.set:
             stats = trainer.iteration()
@@ -252,8 +254,7 @@ def run(args) -> int:
                     export_policy(ev)
             stats["wall_steps_per_s"] = (trainer.env_steps - start_steps) / (time.time() - t0)
             log.write(stats)
-            if not args.quiet:
-                _progress(trainer, cfg, stats, t0, start_steps)
+            bar.set(trainer.env_steps, _progress_extra(trainer, cfg, stats))
             if time.time() - last_ck > cfg.checkpoint_every_s:
                 checkpoint()
                 last_ck = time.time()
@@ -263,6 +264,7 @@ def run(args) -> int:
         clean = False
         print("\ntrain: aborted mid-iteration; the last periodic checkpoint is kept", file=sys.stderr)
     finally:
+        bar.close()
         stop.restore()
         if clean:
             checkpoint()
@@ -295,17 +297,12 @@ class _StopFlag:
             signal.signal(sig, old)
 
 
-def _progress(trainer, cfg, stats, t0, start_steps):
-    rate = stats["wall_steps_per_s"]
-    left = (cfg.total_steps - trainer.env_steps) / max(rate, 1e-9)
-    frac = trainer.env_steps / cfg.total_steps
-    bar = "#" * int(frac * 20)
+def _progress_extra(trainer, cfg, stats) -> str:
+    """What the progress line says after the bar: the iteration and its training figures."""
     succ = " ".join(f"s{n}={stats.get(f'success_{n}', float('nan')):.2f}" for n in cfg.n_choices)
     ev = " ".join(f"e{k[-1]}={v:.2f}" for k, v in stats.items() if k.startswith("eval_hard_"))
-    print(f"[{bar:20s}] it {trainer.iter} {trainer.env_steps / 1e6:.2f}M/{cfg.total_steps / 1e6:.0f}M "
-          f"{rate:.0f} st/s ETA {left / 3600:.1f} h | {succ} {ev} "
-          + (f"demo={stats['demo_success']:.2f} " if "demo_success" in stats else "")
-          + (f"refused={stats['refused_fraction']:.2f} " if stats.get("refused_fraction") else "")
-          + (f"bc={stats['demo_bc_nll']:.1f} " if "demo_bc_nll" in stats else "")
-          + f"pmr {stats.get('pmr_size', 0)} "
-          f"ent {stats.get('entropy', 0):.2f}", file=sys.stderr, flush=True)
+    return (f"it {trainer.iter} {succ} {ev} "
+            + (f"demo={stats['demo_success']:.2f} " if "demo_success" in stats else "")
+            + (f"refused={stats['refused_fraction']:.2f} " if stats.get("refused_fraction") else "")
+            + (f"bc={stats['demo_bc_nll']:.1f} " if "demo_bc_nll" in stats else "")
+            + f"pmr {stats.get('pmr_size', 0)} ent {stats.get('entropy', 0):.2f}")

@@ -128,6 +128,12 @@ class BuildOptions:
         "--step", action="store_true", help="show each planned move (with the twin's dry run of it) and wait "
         "for the operator: yes, skip it (the designer is asked again) or stop"))
     approve: object = None                 # --step's prompt: (step, ins, traj, dry run) -> yes | skip | stop
+    live: int | None = field(default=None, metadata=flag(
+        "--live", type=int, nargs="?", const=8765, metavar="PORT",
+        help="serve the build's channels live to the Foxglove app (WebSocket, default port 8765; "
+             "docs/foxglove-layout.json)"))
+    live_host: str = field(default="127.0.0.1", metadata=flag(
+        "--live-host", metavar="ADDR", help="the address --live listens on (default: loopback only)"))
     config: object = None                  # CellConfig (None: the packaged one)
     serve_local: tuple = ("designer", "planner", "twin")   # the rest are served elsewhere on the bus
     camera: str | None = field(default=None, metadata=flag(
@@ -189,13 +195,16 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
         require_secure(getattr(bus, "bus_config", None) or cfg, real_arm=True)
         hw = _connect_xarm(o.ip, o.low_level, o.serve_local, o.config, o.speed, o.yes)
     bus = bus or Bus.open(o.config)
-    rec = None
+    rec = live = None
     services = []
     scanner = None
     try:
         camera = camera_choice(o.camera, o.arm, o.ip, cfg) if o.scan == "perception" else None
-        if o.record:
-            rec = Recorder(bus, o.out, run=dict(
+        if o.live is not None:          # the recorder's channels, served live as they are written
+            from cell.runtime.live import LiveView
+            live = LiveView(o.live, o.live_host).advertise(bus.cell_id)
+        if o.record or live is not None:
+            rec = Recorder(bus, o.out, sinks=[live] if live else (), run=dict(
                 task=scene.to_dict(), policy=card, seed=o.seed, low_level=o.low_level, arm=o.arm,
                 scan=(f"perception: every scan through the hand camera ({camera})" if camera else
                       "ground truth: every scan reads the twin's state (--ground-truth), no camera"),
@@ -239,4 +248,6 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
         if rec:
             time.sleep(0.2)        # let the last messages arrive
             rec.close()
+        if live is not None:
+            live.close()
         bus.close()

@@ -56,7 +56,7 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
-from mcap_protobuf.schema import register_schema
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from cell.core import paths, xarm7
 from cell.core.geometry import inv, matrix_to_quat
@@ -88,6 +88,12 @@ _PEEK = re.compile(rb'^\{"v":(\d+),"kind":"([a-z_]+)"')   # the envelope Message
 _CONVERTED = {"scene", "instruction", "log", "frames"}       # kinds with a Foxglove channel
 _LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "warn": Log.WARNING,
            "error": Log.ERROR, "fatal": Log.FATAL}
+
+
+def proto_schema(cls) -> tuple:
+    """(schema encoding, bytes) of a protobuf message class: its FileDescriptorSet, as MCAP and
+    the Foxglove WebSocket protocol both carry it."""
+    return SchemaEncoding.Protobuf, build_file_descriptor_set(message_class=cls).SerializeToString()
 
 
 def recording_path(cell_id: str, folder=None, now: datetime | None = None, claim: bool = False) -> Path:
@@ -150,12 +156,15 @@ class Recorder:
 
     def __init__(self, bus=None, path=None, *, cell_id: str | None = None, run: dict | None = None,
                  chunk_size: int = CHUNK_SIZE, flush_s: float = FLUSH_S, foxglove: bool = True,
-                 arm_links=None, config=None, tf_hz: float = TF_HZ):
+                 arm_links=None, config=None, tf_hz: float = TF_HZ, sinks=()):
         """run: metadata (task, policy, config, seed, ...; values JSON-encoded if not str);
         arm_links: optional q -> [(link name, pos, quat xyzw)] in the table frame, recorded on /tf
         from ArmState instead of the xArm7 FK tree; config: the cell config whose
         camera.hand_eye places the camera on the flange (None: load_config()'s default);
-        tf_hz: the most /tf updates a second from the cell's ArmState (0: none)."""
+        tf_hz: the most /tf updates a second from the cell's ArmState (0: none); sinks: more
+        places every channel and message goes, as written here (runtime/live.py's LiveView:
+        sink.channel(topic, schema name, schema encoding, schema bytes, message encoding) -> a
+        handle with .log(data, t_ns))."""
         self.bus = bus
         self.cell_id = cell_id or (bus.cell_id if bus is not None else "cell0")
         self.path = Path(path) if path is not None else recording_path(self.cell_id, claim=True)
@@ -179,6 +188,8 @@ class Recorder:
         self._w.start(profile="", library="bridge-cell recorder")
         self._schemas: dict = {}        # schema name -> id
         self._channels: dict = {}       # (topic, schema name) -> id
+        self.sinks = list(sinks)
+        self._sink_channels: dict = {}  # channel id -> [each sink's handle]
         self._blocks: dict = {}         # block id -> length, from the last scene (for the plan cube)
         self._closed = False
         self._subs: list = []
@@ -305,6 +316,8 @@ class Recorder:
                 return
             ch = self._channels.get((k, schema)) or self._channel(k, schema, lambda: self._json_schema(cls))
             self._w.add_message(ch, t_ns, data, t_ns)
+            for h in self._sink_channels.get(ch, ()):
+                h.log(data, t_ns)
             self.count += 1
             self.bytes += len(data)
             for topic, proto in fox:
@@ -334,24 +347,32 @@ class Recorder:
             self._write_proto(topic, proto, t_ns)
 
     # -- internals (called with the lock held) ------------------------------------------------------
-    def _channel(self, topic, schema_name, make_schema, encoding=MessageEncoding.JSON):
+    def _channel(self, topic, schema_name, schema_of, encoding=MessageEncoding.JSON):
+        """The channel (topic, schema), registered on first use with schema_of() -> (schema
+        encoding, schema bytes); every sink gets the same channel."""
         ch = self._channels.get((topic, schema_name))
         if ch is None:
             sid = self._schemas.get(schema_name)
+            schema = schema_of()
             if sid is None:
-                sid = self._schemas[schema_name] = make_schema()
+                sid = self._schemas[schema_name] = self._w.register_schema(schema_name, *schema)
             ch = self._channels[(topic, schema_name)] = self._w.register_channel(topic, encoding, sid)
+            self._sink_channels[ch] = [s.channel(topic, schema_name, *schema, encoding) for s in self.sinks]
         return ch
 
-    def _json_schema(self, cls):
-        return self._w.register_schema(cls.SCHEMA, SchemaEncoding.JSONSchema, json.dumps(cls.json_schema()).encode())
+    @staticmethod
+    def _json_schema(cls):
+        return SchemaEncoding.JSONSchema, json.dumps(cls.json_schema()).encode()
 
     def _write_proto(self, topic, proto, t_ns):
         if self._closed:
             return
         name = type(proto).DESCRIPTOR.full_name
-        ch = self._channel(topic, name, lambda: register_schema(self._w, type(proto)), MessageEncoding.Protobuf)
-        self._w.add_message(ch, t_ns, proto.SerializeToString(), t_ns)
+        ch = self._channel(topic, name, lambda: proto_schema(type(proto)), MessageEncoding.Protobuf)
+        data = proto.SerializeToString()
+        self._w.add_message(ch, t_ns, data, t_ns)
+        for h in self._sink_channels.get(ch, ()):
+            h.log(data, t_ns)
 
     def _foxglove_of(self, msg, t_ns, k=None) -> list:
         if isinstance(msg, SceneMsg):

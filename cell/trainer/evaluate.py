@@ -34,7 +34,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple:
 
 
 def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, keep_final: bool = False,
-                 sample: bool = False, on_refusal: str = "repeat") -> dict:
+                 sample: bool = False, on_refusal: str = "repeat", progress=None) -> dict:
     """Run `episodes` evaluation episodes on the vectorised envs with argmax actions (the
     paper's protocol), or actions sampled from the policy (`sample`, seeded: reproducible).
     on_refusal="next-block": after a refused instruction the argmax avoids the refused blocks
@@ -71,6 +71,8 @@ def run_episodes(model, venv, cfg: TaskConfig, episodes: int, seed: int = 0, kee
                 endings[ending(bool(succ[e]), int(a[e, 0]), bool(infos[e].get("plan_failed")))] += 1
                 if keep_final:
                     finals.append(states[e])
+                if progress is not None:
+                    progress.update()
     out = summarise(results, finals if keep_final else None)
     out["outcomes"] = results
     out["refusals"] = dict(sorted(refusals.items(), key=lambda kv: -kv[1]))
@@ -134,7 +136,7 @@ def eval_task_state(i: int, seed: int = 0, cfg=None) -> np.ndarray:
 
 def evaluate_search(model, cfg, episodes: int, seed: int = 0, k: int = 16, beam: int = 1,
                     budget_s: float | None = 30.0, workers: int | None = None, keep_final: bool = False,
-                    feasible=None) -> dict:
+                    feasible=None, progress=None) -> dict:
     """Success of the search over `episodes` evaluation tasks (a bridge standing after some
     step <= horizon), in the format of evaluate.summarise plus design times."""
     from cell.designer.search import Search
@@ -145,6 +147,8 @@ def evaluate_search(model, cfg, episodes: int, seed: int = 0, k: int = 16, beam:
             results.append((int(r.final_state[0]), bool(r.success), gap_of_state(r.final_state)))
             times.append(r.design_s)
             finals.append(r.final_state)
+            if progress is not None:
+                progress.update()
     out = summarise(results, finals if keep_final else None)
     out.update(outcomes=results, search=dict(k=k, beam=beam, budget_s=budget_s),
                design_s_median=float(np.median(times)), design_s_p95=float(np.percentile(times, 95)))

@@ -1,0 +1,101 @@
+"""`cell build --live`: a viewer speaking the Foxglove WebSocket protocol connects to a build as
+it runs, sees the channels advertised with their schema names, subscribes, and decodes a
+foxglove.SceneUpdate and a foxglove.FrameTransform from the build. A port in use is exit 2."""
+import socket
+import threading
+import time
+
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+from cell.bench.live_viewer import Viewer
+from cell.cli import main
+from cell.core.scene import make_scene
+from cell.runtime.build import BuildOptions, run_build
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_viewer_decodes_the_scene_and_the_transforms_of_a_running_build(tmp_path):
+    port, result = _free_port(), {}
+    opts = BuildOptions(policy="", designer="scripted", scan="ground_truth", low_level="motion", live=port,
+                        out=str(tmp_path / "live.mcap"), display=None)
+    build = threading.Thread(target=lambda: result.update(r=run_build(make_scene([0.25] * 3, gap=0.15), opts)))
+    build.start()
+    try:
+        end = time.monotonic() + 90               # the build opens the port once its start-up is done
+        while True:
+            try:
+                v = Viewer("127.0.0.1", port, timeout=30)
+                break
+            except (ConnectionError, OSError):
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.05)
+        ads = v.wait_for_topics(["/scene", "/tf", "/log", "cell/cell0/trajectory", "cell/cell0/instruction"],
+                                timeout=30)
+        assert ads["/scene"]["schemaName"] == "foxglove.SceneUpdate" and ads["/scene"]["encoding"] == "protobuf"
+        assert ads["/tf"]["schemaName"] == "foxglove.FrameTransform"
+        assert ads["cell/cell0/trajectory"]["encoding"] == "json"
+        v.subscribe(["/scene", "/tf"])
+        scene = tf = None
+        end = time.monotonic() + 60
+        while (scene is None or tf is None) and time.monotonic() < end:
+            kind, m = v.next()
+            if kind != "message":
+                continue
+            topic, _, payload = m
+            if topic == "/scene" and scene is None:
+                scene = SceneUpdate.FromString(payload)
+            elif topic == "/tf" and tf is None:
+                tf = FrameTransform.FromString(payload)
+        v.close()
+    finally:
+        build.join(timeout=120)
+    assert scene is not None and scene.entities and any(e.cubes for e in scene.entities)
+    assert tf is not None and tf.parent_frame_id and tf.child_frame_id
+    assert result["r"].report.fault is None and result["r"].verified
+
+
+def test_live_on_a_port_in_use_is_exit_2_naming_it(capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert main(["build", "--twin", "--ground-truth", "--live", str(port), "--seed", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"port {port}" in err[0]
+
+
+def test_a_recording_replayed_live_serves_its_channels(tmp_path):
+    """`cell replay FILE --live`: the recording's channels with their schemas, and its scene."""
+    from cell.core.messages import LogMsg, SceneMsg
+    from cell.runtime.live import LiveView
+    from cell.runtime.recorder import Recorder
+    path = tmp_path / "r.mcap"
+    with Recorder(None, path) as rec:
+        rec.write(SceneMsg.of(make_scene([0.2, 0.3], gap=0.3), stage="scan", source="twin"))
+        for k in range(5):
+            rec.write(LogMsg(level="info", text=f"line {k}", source="test"), t_ns=time.time_ns() + k * 100_000_000)
+    view = LiveView(_free_port())
+    try:
+        v = Viewer("127.0.0.1", view.port, timeout=30)
+        play = threading.Thread(target=view.play, args=(path, 1.0))
+        play.start()
+        ads = v.wait_for_topics(["/scene", "cell/cell0/scene"], timeout=30)
+        assert ads["/scene"]["schemaName"] == "foxglove.SceneUpdate" and ads["cell/cell0/scene"]["encoding"] == "json"
+        v.subscribe(["/scene"])
+        end, scene = time.monotonic() + 30, None
+        while scene is None and time.monotonic() < end:
+            kind, m = v.next()
+            if kind == "message" and m[0] == "/scene":
+                scene = SceneUpdate.FromString(m[2])
+        play.join(timeout=30)
+        v.close()
+    finally:
+        view.close()
+    assert scene is not None and len([e for e in scene.entities if e.cubes]) >= 4      # 2 cliffs, 2 blocks
