@@ -26,6 +26,9 @@ def add_args(p):
                         "policy's rollout and the scripted plan; policy: the search without the scripted "
                         "anchor; scripted: the scripted geometric designer alone")
     add_flags(p, BuildOptions)
+    p.add_argument("--continue", dest="continue_from", metavar="RECORDING",
+                   help="go on with the build a recording stopped (a fault, then an operator's clear, or "
+                        "Ctrl-C): its task, designer and policy; the table as it stands, the blocks in place stay")
     p.add_argument("--remote", action="append", default=[], choices=["designer", "planner", "twin"],
                    help="a component served by another process (cell serve ...); not started here")
     add_bus_args(p)
@@ -79,6 +82,29 @@ DESIGNER_NOTE = dict(
     scripted="the scripted geometric designer")
 
 
+def _continuation(args):
+    """--continue: the recording's task, designer and policy in args (a task or designer flag
+    given beside it is refused: the recording decides)."""
+    if not args.continue_from:
+        return None
+    if args.blocks is not None or args.gap is not None:
+        raise UsageError("--continue: the task comes from the recording; drop --blocks/--gap")
+    from cell.runtime.continuation import read_continuation
+    c = read_continuation(args.continue_from)
+    if (args.arm or "twin") != c.arm:
+        raise UsageError(f"--continue {c.path}: that build ran on the {c.arm}, not the {args.arm or 'twin'}")
+    args.seed = c.seed
+    if not args.policy and c.policy:
+        args.policy = c.policy
+    if args.designer == "auto" and c.designer == "policy":
+        args.designer = "policy"
+    if args.low_level == BuildOptions.low_level and c.low_level != args.low_level:
+        args.low_level = c.low_level
+    print(f"continue: {c.path}: {len(c.placed)} block(s) in place stay "
+          f"({', '.join(map(str, c.placed)) or 'none'}); the designer places the rest")
+    return c
+
+
 def choose_designer(choice: str, policy: str, explicit: bool, search: int) -> str:
     """auto: the design search over the learned policy's proposals, anchored on the policy's own
     rollout and on the scripted designer's plan ("search"); with --search 1 the paper's
@@ -122,7 +148,8 @@ def run(args) -> int:
         check_port(args.live_host, args.live)
     if args.step and args.yes:
         raise UsageError("--step and --yes: one asks the operator before each move, the other never asks")
-    scene = scene_from_args(args)
+    continues = _continuation(args)
+    scene = scene_from_args(args) if continues is None else continues.last
     from cell.core.tasks import cannot_span
     why = cannot_span(scene.lengths, scene.gap)
     if why:
@@ -137,7 +164,7 @@ def run(args) -> int:
                       seed=args.seed, designer=designer, serve_local=local,
                       config=load_config(args.config) if args.config else None,
                       search=1 if designer == "scripted" else args.search,
-                      approve=ask_operator if args.step else None)
+                      approve=ask_operator if args.step else None, continues=continues)
     result = run_build(scene, opts, bus=bus_from_args(args))
     if result.report.fault:
         from cell.core.errors import Fault

@@ -307,6 +307,7 @@ class Search:
         self._cache: dict = {}           # (digest, instr) -> Outcome, within one design
         self._feasible: dict = {}        # (digest, instr) -> the hook's answer, within one design
         self._refused: tuple = (None, frozenset())   # (state digest, block indices the low level refused there)
+        self._fixed: frozenset = frozenset()         # block indices never to move (a continued build's placed ones)
         self._plan = None                # (DesignResult, t0) followed by step() while the twin agrees
         self._bridge_deadline = None
         self._bridge_started = False
@@ -456,6 +457,8 @@ class Search:
         pl = instr if isinstance(instr, Placement) else decode(instr)
         if pl is None:
             return True
+        if pl.index in self._fixed:
+            return False                                # placed before the build was continued: it stays
         dg = digest(parent.state)
         if dg == self._refused[0] and pl.index in self._refused[1]:
             return False                                # the cell's low level already said no here
@@ -556,7 +559,7 @@ class Search:
         return DesignResult(list(best.actions), list(best.states), best.success, best.state,
                             time.monotonic() - start, self.sims - sims0, info)
 
-    def step(self, x, t: int | None = None, deadline: float | None = None, refused=()):
+    def step(self, x, t: int | None = None, deadline: float | None = None, refused=(), fixed=()):
         """The next instruction for scene/state `x` at design step t -> (action, info).
 
         t defaults to scene.meta['step'] for a Scene, else 0; t == 0 starts a bridge (and its
@@ -565,7 +568,8 @@ class Search:
         again; a state it did not predict (the twin diverged) is searched afresh.
         `refused`: block indices whose moves the cell's low level refused from this very scene
         (its planner plans from the arm's real joints, the search's check from its own): the
-        scene is searched afresh with no move of those blocks from it.
+        scene is searched afresh with no move of those blocks from it. `fixed`: block indices
+        that never move (a continued build's blocks already in place).
         """
         state = as_state(x)
         if t is None:
@@ -578,6 +582,8 @@ class Search:
             deadline = self._bridge_deadline
         dg = digest(state)
         self._refused = (dg, frozenset(int(k) for k in refused))
+        if frozenset(fixed) != self._fixed:
+            self._fixed, self._plan = frozenset(int(k) for k in fixed), None
         plan, t0 = self._plan if self._plan else (None, 0)
         i = t - t0
         if plan is not None and not refused and 0 <= i < len(plan.actions) and digest(plan.states[i]) == dg:

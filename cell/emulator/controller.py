@@ -90,6 +90,7 @@ class EmulatedController:
         self.servo_t = self.servo_dt = 0.0
         self.last_servo_t = None
         self.motion_t0 = None                         # first motion command: fault times count from it
+        self.releases: list = []                      # when the gripper let go of a block (faults /releaseN)
         self.queue: list = []                         # mode 0 targets
         self._otg_init()
         self.steps = 0
@@ -410,7 +411,10 @@ class EmulatedController:
         if self.motion_t0 is None:
             return
         for f in self.faults:
-            if f.fired or now - self.motion_t0 < f.at:
+            if f.release:                               # counted from the release-th block let go of
+                if f.fired or len(self.releases) < f.release or now - self.releases[f.release - 1] < f.at:
+                    continue
+            elif f.fired or now - self.motion_t0 < f.at:
                 continue
             f.fired = True
             self._event(f"fault {f}")
@@ -536,6 +540,7 @@ class EmulatedController:
                     reached = False
             elif a.held is not None:                  # opened (as TwinArm: open, then let go)
                 a._detach()
+                self.releases.append(self.now())
             g["status"] = 0 if reached else 2
             self._event(f"gripper at {self.gripper_pos()} ({'reached' if reached else 'stopped on an object'})")
 

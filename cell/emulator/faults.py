@@ -8,6 +8,8 @@ target), so "31@0.5" means: half a second into the first motion, raise C31.
     W11@0.2            controller warning 11 (motion goes on, the warning flag on every reply)
     drop@1.0           every connection closed (new connections are accepted again)
     stall@1.0          no more replies and no more reports (sockets stay open); the arm holds
+    C31@0.5/release1   counted from the first block the gripper lets go of instead (a fault
+                       after a placement: the block stays where it was put)
 """
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ from dataclasses import dataclass
 from cell.core.errors import UsageError
 
 KINDS = ("error", "warning", "drop", "stall")
-_SPEC = re.compile(r"^(?:(?P<tag>[CcWw])?(?P<code>\d+)|(?P<word>drop|stall))@(?P<at>[0-9]*\.?[0-9]+)(?P<sticky>!?)$")
+_SPEC = re.compile(r"^(?:(?P<tag>[CcWw])?(?P<code>\d+)|(?P<word>drop|stall))@(?P<at>[0-9]*\.?[0-9]+)(?P<sticky>!?)"
+                   r"(?:/release(?P<release>[1-9][0-9]*))?$")
 
 
 @dataclass
@@ -26,25 +29,27 @@ class FaultSpec:
     at: float                  # s after the first motion command
     code: int = 0
     sticky: bool = False       # errors: survive clean_error
+    release: int = 0           # > 0: `at` counts from the release-th block let go of, not the first motion
     fired: bool = False
 
     def __str__(self):
         head = {"error": f"C{self.code}", "warning": f"W{self.code}"}.get(self.kind, self.kind)
-        return f"{head}@{self.at:g}{'!' if self.sticky else ''}"
+        return f"{head}@{self.at:g}{'!' if self.sticky else ''}{f'/release{self.release}' if self.release else ''}"
 
 
 def parse_fault(text: str) -> FaultSpec:
-    """'C31@0.5', '31@0.5', 'C1@0!', 'W11@0.2', 'drop@1', 'stall@1' -> FaultSpec; UsageError otherwise."""
+    """'C31@0.5', '31@0.5', 'C1@0!', 'W11@0.2', 'drop@1', 'stall@1', 'C31@0.5/release1' -> FaultSpec;
+    UsageError otherwise."""
     from cell.drivers import errors_xarm
     m = _SPEC.match(text.strip())
     if not m:
         raise UsageError(f"--fault {text!r}: expected CODE@SECONDS (e.g. C31@0.5, W11@0.2, C1@0!), "
-                         "drop@SECONDS or stall@SECONDS")
+                         "drop@SECONDS or stall@SECONDS, each with /releaseN to count from the N-th release")
     at = float(m["at"])
     if m["word"]:
         if m["sticky"]:
             raise UsageError(f"--fault {text!r}: '!' (sticky) applies to error codes only")
-        return FaultSpec(m["word"], at)
+        return FaultSpec(m["word"], at, release=int(m["release"] or 0))
     code = int(m["code"])
     warning = (m["tag"] or "C").upper() == "W"
     table = errors_xarm.WARNINGS if warning else errors_xarm.ERRORS
@@ -54,7 +59,7 @@ def parse_fault(text: str) -> FaultSpec:
                          f"(known: {', '.join(map(str, table))})")
     if warning and m["sticky"]:
         raise UsageError(f"--fault {text!r}: '!' (sticky) applies to error codes only")
-    return FaultSpec("warning" if warning else "error", at, code, bool(m["sticky"]))
+    return FaultSpec("warning" if warning else "error", at, code, bool(m["sticky"]), int(m["release"] or 0))
 
 
 def check_after(flag: str, value) -> float | None:

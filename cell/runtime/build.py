@@ -132,6 +132,7 @@ class BuildOptions:
         "--live", type=int, nargs="?", const=8765, metavar="PORT",
         help="serve the build's channels live to the Foxglove app (WebSocket, default port 8765; "
              "docs/foxglove-layout.json)"))
+    continues: object = None               # a runtime.continuation.Continuation (cell build --continue)
     live_host: str = field(default="127.0.0.1", metadata=flag(
         "--live-host", metavar="ADDR", help="the address --live listens on (default: loopback only)"))
     config: object = None                  # CellConfig (None: the packaged one)
@@ -209,7 +210,9 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
                 scan=(f"perception: every scan through the hand camera ({camera})" if camera else
                       "ground truth: every scan reads the twin's state (--ground-truth), no camera"),
                 camera=camera, hand_eye=dict(source=cfg.camera.hand_eye.source, mount=mount.tolist()),
-                designer=o.designer, physics="twin")).start()
+                designer=o.designer, policy_path=str(o.policy or ""), physics="twin",
+                continues=o.continues.path if o.continues else "",
+                placed=list(o.continues.placed) if o.continues else [])).start()
         if "twin" in o.serve_local:
             twin, _ = serve_twin(bus, scene, low_level=o.low_level, gui=o.gui, seed=o.seed, hw=hw)
             services.append(twin)
@@ -226,7 +229,7 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
         if o.video and "twin" in o.serve_local:
             twin.start_video(o.video)
         ctl = Controller(bus, display=o.display, max_steps=o.max_steps, scanner=scanner,
-                         speed=o.speed if o.arm == "xarm" else None, approve=o.approve)
+                         speed=o.speed if o.arm == "xarm" else None, approve=o.approve, continues=o.continues)
         report = ctl.run()
         if o.video and "twin" in o.serve_local:
             twin.stop_video()

@@ -110,8 +110,12 @@ def verify(scene: Scene) -> Verdict:
 
 class Controller:
     def __init__(self, bus, required=("designer", "planner", "twin"), max_steps: int = MAX_STEPS,
-                 display=None, timeouts=None, scanner=None, speed: float | None = None, approve=None):
+                 display=None, timeouts=None, scanner=None, speed: float | None = None, approve=None,
+                 continues=None):
         self.bus = bus
+        # a continued build (runtime/continuation.py): the first scan must match its last scene,
+        # and the blocks already in place stay there
+        self.continues = continues
         # --step: approve(step, instruction, trajectory, dry_run_detail) -> "yes" | "skip" | "stop",
         # asked before each planned move runs
         self.approve = approve
@@ -263,6 +267,11 @@ class Controller:
                     scan = self._request(Stage.SCAN, "rpc/scan", None)
                     scene = scan.to_scene()
                 focus_y = None
+                if self.continues is not None:
+                    if step == 0:
+                        from cell.runtime.continuation import check_matches
+                        check_matches(self.continues.last, scene)
+                    scene.meta["placed"] = list(self.continues.placed)
                 scene.meta["step"] = step
                 # blocks whose moves the planner or the twin refused since the last move: a
                 # refusal leaves the scene as it was, and the designer would repeat itself

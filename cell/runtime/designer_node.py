@@ -50,12 +50,15 @@ class DesignerService:
         # the controller lists the blocks whose moves were refused since the scene last changed
         refused_ids = set(scene.meta.get("refused", ()))
         refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
+        # a continued build: the blocks already in place stay where they are
+        placed_ids = set(scene.meta.get("placed", ()))
+        placed = {i for i, b in enumerate(scene.blocks) if b.id in placed_ids}
         if self.search is not None:
             from cell.designer.search import as_placement
-            a, info = self.search.step(scene, step, refused=refused)
+            a, info = self.search.step(scene, step, refused=refused, fixed=placed)
             if step and info.get("replanned"):
                 self._log("info", f"re-design at step {step}: the scene is not the one predicted, "
                                   f"searched afresh ({info.get('sims', 0)} simulations)")
             tag = f"search-k{self.search.k}" + ("+scripted" if self.search.scripted else "")
             return instruction_of(as_placement(a), scene, step, f"{tag} ({info.get('source')})")
-        return instruction_of(self.designer.propose(scene, refused), scene, step, "policy")
+        return instruction_of(self.designer.propose(scene, refused | placed), scene, step, "policy")
