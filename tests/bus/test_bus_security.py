@@ -82,10 +82,11 @@ def test_the_generated_acl_denies_by_default_and_allows_each_component_its_own_k
     k = lambda *s: {f"cell/cell0/{x}" for x in s}
     serve = {c: _allowed(ACL, c, "ingress", "reply") for c in COMPONENTS}
     assert serve["designer"] == k("rpc/design") and serve["planner"] == k("rpc/plan", "rpc/plan_view")
-    assert serve["twin"] == k("rpc/execute", "rpc/scan", "rpc/capture") and serve["camera"] == k("rpc/capture")
+    assert serve["twin"] == k("rpc/execute", "rpc/dry_run", "rpc/scan", "rpc/capture") and serve["camera"] == k("rpc/capture")
     assert serve["controller"] == set() and serve["recorder"] == set()
     assert _allowed(ACL, "controller", "ingress", "query") == k("rpc/scan", "rpc/capture", "rpc/plan",
-                                                                "rpc/plan_view", "rpc/design", "rpc/execute")
+                                                                "rpc/plan_view", "rpc/design", "rpc/execute",
+                                                                "rpc/dry_run")
     assert all(not _allowed(ACL, c, "ingress", "query") for c in COMPONENTS if c != "controller")
     puts = {c: _allowed(ACL, c, "ingress", "put") for c in COMPONENTS}
     assert [c for c in COMPONENTS if "cell/cell0/estop" in puts[c]] == ["controller"]
