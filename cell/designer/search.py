@@ -308,6 +308,7 @@ class Search:
         self._feasible: dict = {}        # (digest, instr) -> the hook's answer, within one design
         self._refused: tuple = (None, frozenset())   # (state digest, block indices the low level refused there)
         self._fixed: frozenset = frozenset()         # block indices never to move (a continued build's placed ones)
+        self._root_joints: tuple = (None, None)      # (state digest, the arm's joints there): plan checks start there
         self._plan = None                # (DesignResult, t0) followed by step() while the twin agrees
         self._bridge_deadline = None
         self._bridge_started = False
@@ -467,6 +468,10 @@ class Search:
         key = (dg, _key(instr))      # a plan check costs 0.1-1 s: ask once per design
         if key not in self._feasible:
             scene, _ = scene_from_state(parent.state)
+            if dg == self._root_joints[0]:
+                # the first move plans from where the arm is (the cell's planner does the same); later
+                # ones from home, where each pick-and-place ends
+                scene.joints = list(self._root_joints[1])
             self._feasible[key] = bool(self.feasible(scene, pl))
         return self._feasible[key]
 
@@ -582,6 +587,8 @@ class Search:
             deadline = self._bridge_deadline
         dg = digest(state)
         self._refused = (dg, frozenset(int(k) for k in refused))
+        joints = getattr(x, "joints", None) if isinstance(x, Scene) else None
+        self._root_joints = (dg, joints) if joints is not None and len(joints) == 7 else (None, None)
         if frozenset(fixed) != self._fixed:
             self._fixed, self._plan = frozenset(int(k) for k in fixed), None
         plan, t0 = self._plan if self._plan else (None, 0)

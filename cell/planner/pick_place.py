@@ -140,6 +140,13 @@ class PickPlacePlanner:
                      f"no feasible grasp: {rejected[:3]}")
         best_tried = False                   # best is still the no-grasp placeholder
         result = None
+        home = self.robot.home_q()
+        if np.max(np.abs(q0 - home)) > 1e-6:
+            # then the grasps IK finds from home: from a scan pose the nearest branch can lead into
+            # a place the arm folds onto itself, which the branch a pick from home takes does not
+            grasps = list(grasps) + [_Later(lambda: feasible_grasps(self.robot, self.checker, T_block, home,
+                                                                    self.seed, rejected, offsets))]
+        grasps = _expand(grasps)
         for g in grasps:
             for option in self._place_options(ins, g, stats):
                 if time.perf_counter() - t0 > self.max_time:
@@ -299,3 +306,18 @@ def plan_pick_place(scene: Scene, instruction, planner: PickPlacePlanner | None 
     """One-shot convenience: a fresh planner unless one is given."""
     return (planner or PickPlacePlanner(**kw)).plan(scene, instruction)
 
+
+
+class _Later:
+    """A list of candidates computed only when the ones before it have all failed."""
+
+    def __init__(self, make):
+        self.make = make
+
+
+def _expand(items):
+    for it in items:
+        if isinstance(it, _Later):
+            yield from it.make()
+        else:
+            yield it
