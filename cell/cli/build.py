@@ -100,8 +100,8 @@ def _continuation(args):
         args.designer = "policy"
     if args.low_level == BuildOptions.low_level and c.low_level != args.low_level:
         args.low_level = c.low_level
-    print(f"continue: {c.path}: {len(c.placed)} block(s) in place stay "
-          f"({', '.join(map(str, c.placed)) or 'none'}); the designer places the rest")
+    print(f"continue: {c.path}: the table is scanned as it stands; the blocks in place stay, the designer "
+          "places the rest")
     return c
 
 

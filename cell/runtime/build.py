@@ -211,8 +211,7 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
                       "ground truth: every scan reads the twin's state (--ground-truth), no camera"),
                 camera=camera, hand_eye=dict(source=cfg.camera.hand_eye.source, mount=mount.tolist()),
                 designer=o.designer, policy_path=str(o.policy or ""), physics="twin",
-                continues=o.continues.path if o.continues else "",
-                placed=list(o.continues.placed) if o.continues else [])).start()
+                continues=o.continues.path if o.continues else "")).start()
         if "twin" in o.serve_local:
             twin, _ = serve_twin(bus, scene, low_level=o.low_level, gui=o.gui, seed=o.seed, hw=hw)
             services.append(twin)

@@ -16,7 +16,9 @@ from cell.core.scene import Scene
 
 PLACED_MM = 10.0          # a block this far from its slot was put somewhere by the recorded build
 MATCH_MM = 20.0           # the table as scanned now: every block within this of where it was last seen
-LENGTH_MM, GAP_MM = 5.0, 10.0
+LENGTH_MM, GAP_MM = 10.0, 10.0  # a fresh first-scan length: a pillar is measured from its side
+PENDING_MM = MATCH_MM + 30.0      # the block of the move that was under way: the planner may have moved
+                                  # its target up to 3 cm (planner/repair.py), and it settles
 
 
 @dataclass
@@ -24,7 +26,8 @@ class Continuation:
     path: str
     task: Scene                     # the recorded task as it started
     last: Scene                     # the table as the recording last saw it
-    placed: list = field(default_factory=list)   # block ids already in place
+    placed: list = field(default_factory=list)   # block ids already in place (set from the first scan)
+    pending: object = None          # the last instruction sent after the last scan: its block may have landed
     designer: str = "search"
     policy: str | None = None
     seed: int = 0
@@ -51,23 +54,33 @@ def read_continuation(path: str) -> Continuation:
         task = Scene.from_dict(run["task"])
     except Exception as e:
         raise UsageError(f"--continue {path}: its task does not read ({e})") from None
-    scans = [r.msg.to_scene() for r in rec.of(SceneMsg) if r.msg.stage == "scan"]
+    from cell.core.messages import Instruction
+    scans = [r for r in rec.of(SceneMsg) if r.msg.stage == "scan"]
     if not scans:
         raise UsageError(f"--continue {path}: holds no scanned scene to continue from")
-    last = scans[-1]
-    start = {b.id: np.asarray(b.pos) for b in task.blocks}
-    placed = [b.id for b in last.blocks
-              if b.id in start and 1000 * float(np.linalg.norm(np.asarray(b.pos) - start[b.id])) > PLACED_MM]
+    last = scans[-1].msg.to_scene()
+    later = [r.msg for r in rec.of(Instruction) if r.t >= scans[-1].t and not r.msg.done]
+    placed = placed_in(task, last)
     designer = str(run.get("designer") or "search")
     if designer == "scripted":
         designer = "search"            # the scripted plan would move placed blocks; the search keeps them
-    return Continuation(path, task, last, placed, designer, run.get("policy_path") or None,
-                        int(run.get("seed") or 0), str(run.get("low_level") or "motion"), str(run.get("arm") or "twin"))
+    return Continuation(path, task, last, placed, later[-1] if later else None, designer,
+                        run.get("policy_path") or None, int(run.get("seed") or 0),
+                        str(run.get("low_level") or "motion"), str(run.get("arm") or "twin"))
 
 
-def check_matches(recorded: Scene, seen: Scene) -> None:
+def placed_in(task: Scene, scene: Scene) -> list:
+    """Ids of the blocks `scene` shows away from where `task` started them: put there by a build."""
+    start = {b.id: np.asarray(b.pos) for b in task.blocks}
+    return [b.id for b in scene.blocks
+            if b.id in start and 1000 * float(np.linalg.norm(np.asarray(b.pos) - start[b.id])) > PLACED_MM]
+
+
+def check_matches(recorded: Scene, seen: Scene, pending=None) -> None:
     """UsageError naming what differs between the recording's last scene and the table as the
-    camera sees it now (another task, or blocks moved since)."""
+    camera sees it now (another task, or blocks moved since). `pending`: the instruction the
+    recorded build was carrying out when it stopped; its block may be at its target instead."""
+    from cell.core.scene import CLIFF_X
     diffs = []
     if len(recorded.blocks) != len(seen.blocks):
         diffs.append(f"{len(seen.blocks)} blocks seen, the recording has {len(recorded.blocks)}")
@@ -82,8 +95,13 @@ def check_matches(recorded: Scene, seen: Scene) -> None:
         if abs(s.length - b.length) * 1000 > LENGTH_MM:
             diffs.append(f"block {b.id} is {s.length:.3f} m long, recorded {b.length:.3f} m")
         d = 1000 * math.dist(s.pos, b.pos)
-        if d > MATCH_MM:
-            diffs.append(f"block {b.id} is {d:.0f} mm from where the recording last saw it")
+        limit = MATCH_MM
+        if pending is not None and b.id == pending.block_id:
+            d = min(d, 1000 * math.dist(s.pos, (CLIFF_X, pending.y, pending.z)))
+            limit = PENDING_MM
+        if d > limit:
+            where = " or from where its last move was taking it" if limit == PENDING_MM else ""
+            diffs.append(f"block {b.id} is {d:.0f} mm from where the recording last saw it{where}")
     if diffs:
         raise UsageError("--continue: the table is not the recording's: " + "; ".join(diffs[:4])
                          + (f" (and {len(diffs) - 4} more)" if len(diffs) > 4 else ""))

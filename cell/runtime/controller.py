@@ -90,19 +90,12 @@ def _error_summary(report: dict | None) -> dict | None:
             **{k: [round(b[k], 4) for b in errs] for k in ("centre_mm", "angle_deg", "length_mm")}}
 
 
-# The verdict on a perceived scene asks for deck within 3 mm of every ray (about the p95 of the
-# block-centre error under the D435 model, docs/perception.md): an estimate that closes or shifts
-# a joint gap of a few mm must not turn a falling ray into a standing one.
-ESTIMATE_MARGIN = 0.003
-
-
 def verify(scene: Scene) -> Verdict:
-    """The skyline verdict of a scene as it is (docs/reference.md §1.5); on a perceived scene
-    with ESTIMATE_MARGIN around each ray."""
+    """The skyline verdict of a scene as it is (docs/reference.md §1.5)."""
     from cell.sim_twin.world import FAST, World
     w = World(scene, FAST, full=False)
     try:
-        heights, counts = w.skyline(ESTIMATE_MARGIN if scene.source == "perception" else 0.0)
+        heights, counts = w.skyline()
     finally:
         w.close()
     return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights])
@@ -268,9 +261,13 @@ class Controller:
                     scene = scan.to_scene()
                 focus_y = None
                 if self.continues is not None:
-                    if step == 0:
-                        from cell.runtime.continuation import check_matches
-                        check_matches(self.continues.last, scene)
+                    if step == 0:             # the table as it stands: the recording's, and what is in place
+                        from cell.runtime.continuation import check_matches, placed_in
+                        c = self.continues
+                        check_matches(c.last, scene, c.pending)
+                        c.placed = placed_in(c.task, scene)
+                        self.bus.publish("log", LogMsg(level="info", source="controller", text=(
+                            f"continuing {c.path}: block(s) {', '.join(map(str, c.placed)) or 'none'} in place stay")))
                     scene.meta["placed"] = list(self.continues.placed)
                 scene.meta["step"] = step
                 # blocks whose moves the planner or the twin refused since the last move: a

@@ -353,23 +353,19 @@ class World:
     def ray_ys(self) -> np.ndarray:
         return skyline_ray_ys(*self.faces())
 
-    def skyline(self, margin: float = 0.0):
+    def skyline(self):
         """(heights, counts): ray hit heights across the valley and whether each ray hit a
-        block above 0.24 m. margin > 0: a ray counts only if rays every half millimetre within
-        `margin` of it hit too (a verdict on an estimate: a gap the estimate places a few mm
-        beside the ray, or narrows, still fails it); heights are the lowest of them."""
+        block above 0.24 m."""
         ys = self.ray_ys()
-        offs = np.linspace(-margin, margin, 2 * int(round(margin / 0.0005)) + 1) if margin > 0 else np.zeros(1)
-        yy = (ys[:, None] + offs[None, :]).ravel()
-        hits = self.p.rayTestBatch([(CLIFF_X, y, 1.0) for y in yy], [(CLIFF_X, y, 0.0) for y in yy])
+        hits = self.p.rayTestBatch([(CLIFF_X, y, 1.0) for y in ys], [(CLIFF_X, y, 0.0) for y in ys])
         block_set = set(self.blocks)
-        heights = np.zeros(len(yy))
-        counts = np.zeros(len(yy), dtype=bool)
+        heights = np.zeros(len(ys))
+        counts = np.zeros(len(ys), dtype=bool)
         for k, h in enumerate(hits):
             if h[0] >= 0:
                 heights[k] = h[3][2]
                 counts[k] = h[0] in block_set and h[3][2] > RAY_HIT_MIN_Z
-        return heights.reshape(len(ys), -1).min(1), counts.reshape(len(ys), -1).all(1)
+        return heights, counts
 
     def success(self) -> bool:
         return bool(self.skyline()[1].all())

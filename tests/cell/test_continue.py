@@ -23,14 +23,17 @@ def cell(*args, timeout=900):
 @pytest.mark.slow
 def test_continue_after_an_injected_fault_finishes_without_moving_the_placed_blocks(tmp_path, emulator):  # noqa: F811
     from cell.emulator.faults import parse_fault
-    emu = emulator(scene=make_scene([0.2, 0.2, 0.2], gap=0.3), faults=[parse_fault("C31@0.3/release1")])
+    emu = emulator(scene=make_scene([0.2, 0.2, 0.2], gap=0.3), faults=[parse_fault("C31@1.5/release1")])
     first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
     rc, _, err = cell("build", "--arm", "xarm", "--ip", emu.host, "--yes", "--blocks", "0.2,0.2,0.2", "--gap", 0.3,
                       "--designer", "scripted", "--speed", 1.0, "--out", first, "--png", tmp_path / "a.png")
     assert rc == 3 and "C31" in err, err
     c = read_continuation(str(first))
-    assert c.placed, "the fault came after the first placement"
+    assert c.pending is not None                         # stopped during a pick-and-place, after its release
     after_fault = emu.controller.block_poses()           # the emulated world as the fault left it
+    start = make_scene([0.2, 0.2, 0.2], gap=0.3)
+    placed = [b.id for b in start.blocks if np.linalg.norm(np.subtract(after_fault[b.id], b.pos)) > 0.01]
+    assert placed == [c.pending.block_id]
     rc, _, err = cell("arm", "clear", "--ip", emu.host, "--yes")
     assert rc == 0, err
     rc, out, err = cell("build", "--arm", "xarm", "--ip", emu.host, "--yes", "--continue", first, "--speed", 1.0,
@@ -39,9 +42,11 @@ def test_continue_after_an_injected_fault_finishes_without_moving_the_placed_blo
     rec = read_recording(second)
     assert rec.run["continues"] == str(first)
     moved = {r.msg.block_id for r in rec.of(Instruction) if not r.msg.done}
-    assert moved and not moved & set(c.placed)
+    assert moved and not moved & set(placed)
+    notes = [r.msg.text for r in rec.messages if getattr(r.msg, "text", "").startswith("continuing")]
+    assert notes and f"block(s) {placed[0]} in place stay" in notes[0]
     end = emu.controller.block_poses()                   # the emulated world agrees: they did not move
-    for i in c.placed:
+    for i in placed:
         assert np.linalg.norm(np.subtract(end[i], after_fault[i])) < 0.005
 
 
