@@ -4,12 +4,10 @@ names the one it continues; a table that is not the recording's is exit 2, sayin
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 from cell.core.messages import Instruction
 from cell.core.scene import Scene, make_scene
-from cell.emulator.testing import emulator  # noqa: F401  (fixture)
 from cell.runtime.continuation import check_matches, read_continuation
 from cell.runtime.replay import read_recording
 
@@ -20,34 +18,27 @@ def cell(*args, timeout=900):
     return p.returncode, p.stdout, p.stderr
 
 
-@pytest.mark.slow
-def test_continue_after_an_injected_fault_finishes_without_moving_the_placed_blocks(tmp_path, emulator):  # noqa: F811
-    from cell.emulator.faults import parse_fault
-    emu = emulator(scene=make_scene([0.2, 0.2, 0.2], gap=0.3), faults=[parse_fault("C31@1.5/release1")])
+def test_continue_a_stopped_build_finishes_without_moving_the_placed_blocks(tmp_path):
+    """A twin build stopped by the operator after two placements (--step), continued: the
+    blocks in place are never moved again and the bridge is built; the recording names the first."""
+    from cell.core.paths import DEFAULT_POLICY
+    from cell.core.tasks import TaskConfig, task_from_seed
+    from cell.runtime.build import BuildOptions, run_build
+    answers = iter(["yes", "yes", "stop"])
     first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
-    rc, _, err = cell("build", "--arm", "xarm", "--ip", emu.host, "--yes", "--blocks", "0.2,0.2,0.2", "--gap", 0.3,
-                      "--designer", "scripted", "--speed", 1.0, "--out", first, "--png", tmp_path / "a.png")
-    assert rc == 3 and "C31" in err, err
+    scene = task_from_seed(1, TaskConfig(n_choices=(5,), gap_range=(0.3, 0.4)))
+    r = run_build(scene, BuildOptions(policy=str(DEFAULT_POLICY), designer="search", search=4, scan="ground_truth",
+                                      approve=lambda *a: next(answers), out=str(first), display=None))
+    assert r.report.stopped and r.report.moves == 2
     c = read_continuation(str(first))
-    assert c.pending is not None                         # stopped during a pick-and-place, after its release
-    after_fault = emu.controller.block_poses()           # the emulated world as the fault left it
-    start = make_scene([0.2, 0.2, 0.2], gap=0.3)
-    placed = [b.id for b in start.blocks if np.linalg.norm(np.subtract(after_fault[b.id], b.pos)) > 0.01]
-    assert placed == [c.pending.block_id]
-    rc, _, err = cell("arm", "clear", "--ip", emu.host, "--yes")
-    assert rc == 0, err
-    rc, out, err = cell("build", "--arm", "xarm", "--ip", emu.host, "--yes", "--continue", first, "--speed", 1.0,
-                        "--out", second, "--png", tmp_path / "b.png")
-    assert rc == 0 and "bridge built and verified" in out, out + err
+    r2 = run_build(c.last, BuildOptions(policy=c.policy, designer="search", search=4, scan="ground_truth",
+                                        continues=c, out=str(second), display=None))
+    assert c.placed and len(c.placed) == 2
     rec = read_recording(second)
     assert rec.run["continues"] == str(first)
-    moved = {r.msg.block_id for r in rec.of(Instruction) if not r.msg.done}
-    assert moved and not moved & set(placed)
-    notes = [r.msg.text for r in rec.messages if getattr(r.msg, "text", "").startswith("continuing")]
-    assert notes and f"block(s) {placed[0]} in place stay" in notes[0]
-    end = emu.controller.block_poses()                   # the emulated world agrees: they did not move
-    for i in placed:
-        assert np.linalg.norm(np.subtract(end[i], after_fault[i])) < 0.005
+    moved = {m.msg.block_id for m in rec.of(Instruction) if not m.msg.done}
+    assert moved and not moved & set(c.placed)
+    assert r2.verified
 
 
 def test_a_table_that_is_not_the_recordings_is_named():

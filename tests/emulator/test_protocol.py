@@ -81,3 +81,11 @@ def test_sample_checks_name_units_speed_and_limits():
     out[1] = 2.2                                                    # J2 upper limit 2.094
     assert any(p.startswith("position: joint 2") for p in rec.check_servo(5.0, out, out, None))
     assert rec.summary()["units"].startswith("units")
+
+
+def test_a_fault_counted_from_a_release():
+    f = parse_fault("C31@1.5/release2")
+    assert (f.kind, f.code, f.at, f.release) == ("error", 31, 1.5, 2) and str(f) == "C31@1.5/release2"
+    assert parse_fault("drop@1").release == 0
+    with pytest.raises(UsageError):
+        parse_fault("C31@1.5/release0")
