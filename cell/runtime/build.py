@@ -172,7 +172,11 @@ def _designer_node(bus, o: BuildOptions):
 
 
 def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
-    """Build `scene` as `opts` says; `bus`: an open Bus to use (default: one opened from the config)."""
+    """Build `scene` as `opts` says; `bus`: an open Bus to use (default: one opened from the config).
+
+    Long: it starts the build's parts in the order they depend on each other (arm, live view,
+    recorder, twin, camera, planner, designer, controller) and closes them in reverse in one
+    `finally`; split, the half-started state would pass between functions."""
     o = opts
     from cell.designer.policy_file import load_policy
     from cell.runtime.bus import Bus
