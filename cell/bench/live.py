@@ -26,16 +26,9 @@ def _free_port() -> int:
 
 def _viewer(port: int, read: bool, stop: threading.Event, counts: dict):
     from cell.bench.live_viewer import Viewer
-    end = time.monotonic() + 120
-    while not stop.is_set():
-        try:
-            v = Viewer("127.0.0.1", port, timeout=30)
-            break
-        except (ConnectionError, OSError):
-            if time.monotonic() > end:
-                return
-            time.sleep(0.05)
-    else:
+    try:
+        v = Viewer.when_up("127.0.0.1", port, wait=120)
+    except (ConnectionError, OSError):
         return
     try:
         v.wait_for_topics(["/scene", "/tf"], timeout=30)

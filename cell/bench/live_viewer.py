@@ -36,6 +36,19 @@ class Viewer:
         self.subscriptions: dict = {}     # subscription id -> channel id
         self.server_info: dict = {}
 
+    @classmethod
+    def when_up(cls, host: str, port: int, wait: float, timeout: float = 30.0) -> "Viewer":
+        """Connect once the server listens (a build opens its port after its start-up), trying
+        for up to `wait` seconds."""
+        end = time.monotonic() + wait
+        while True:
+            try:
+                return cls(host, port, timeout=timeout)
+            except (ConnectionError, OSError):
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.05)
+
     # -- frames -------------------------------------------------------------------------------------
     def _read(self, n: int) -> bytes:
         while len(self._buf) < n:

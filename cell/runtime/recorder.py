@@ -353,7 +353,7 @@ class Recorder:
         ch = self._channels.get((topic, schema_name))
         if ch is None:
             sid = self._schemas.get(schema_name)
-            schema = schema_of()
+            schema = schema_of() if sid is None or self.sinks else None     # built once per schema without sinks
             if sid is None:
                 sid = self._schemas[schema_name] = self._w.register_schema(schema_name, *schema)
             ch = self._channels[(topic, schema_name)] = self._w.register_channel(topic, encoding, sid)

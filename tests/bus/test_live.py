@@ -27,15 +27,7 @@ def test_a_viewer_decodes_the_scene_and_the_transforms_of_a_running_build(tmp_pa
     build = threading.Thread(target=lambda: result.update(r=run_build(make_scene([0.25] * 3, gap=0.15), opts)))
     build.start()
     try:
-        end = time.monotonic() + 90               # the build opens the port once its start-up is done
-        while True:
-            try:
-                v = Viewer("127.0.0.1", port, timeout=30)
-                break
-            except (ConnectionError, OSError):
-                if time.monotonic() > end:
-                    raise
-                time.sleep(0.05)
+        v = Viewer.when_up("127.0.0.1", port, wait=90)   # the build opens the port once its start-up is done
         ads = v.wait_for_topics(["/scene", "/tf", "/log", "cell/cell0/trajectory", "cell/cell0/instruction"],
                                 timeout=30)
         assert ads["/scene"]["schemaName"] == "foxglove.SceneUpdate" and ads["/scene"]["encoding"] == "protobuf"
