@@ -175,6 +175,7 @@ class CollisionChecker:
         return self.collision(q) is None
 
     fence = None                              # (min xyz, max xyz) the TCP must stay in, table frame
+    _fence_key = _fence_tol = None            # the fence as floats, widened by FENCE_TOL
 
     def collision(self, q) -> str | None:
         """None when collision-free, else a short description of the first contact found
@@ -242,8 +243,12 @@ class CollisionChecker:
     def _outside(self, box) -> str | None:
         """Where an axis-aligned box (lo, hi) leaves the fence, else None. The fence's floor is
         the table: a box may touch it (fingers at a grasp, a block set down) but not go through."""
-        lo, hi = np.asarray(box[0]), np.asarray(box[1])
-        f_lo, f_hi = self.fence[0] - FENCE_TOL, self.fence[1] + FENCE_TOL
+        lo, hi = box
+        if self._fence_key is not self.fence:     # plain floats: this runs for every link of every sample
+            self._fence_key = self.fence
+            self._fence_tol = ([float(v) - FENCE_TOL for v in self.fence[0]],
+                               [float(v) + FENCE_TOL for v in self.fence[1]])
+        f_lo, f_hi = self._fence_tol
         for j in range(3):
             if lo[j] < f_lo[j]:
                 return f"{'xyz'[j]} {lo[j]:.3f} m, below {self.fence[0][j]:.2f}"

@@ -7,7 +7,9 @@ import time
 
 import numpy as np
 
+from cell.core.geometry import block_angle
 from cell.core.messages import TrajectoryMsg
+from cell.core.scene import quat_to_matrix
 from cell.planner.pick_place import PickPlacePlanner, PlanResult, Segment
 from cell.planner.timing import Trajectory
 
@@ -88,17 +90,49 @@ class PlanCheck:
     """feasible(scene, placement) -> bool for the design search on the motion low level: does
     the pick-and-place plan (grasp, OMPL paths, Ruckig timing, every sample checked)? The
     check plans for real on a planning world of its own; `checks`, `failed` and `seconds`
-    count what it cost."""
+    count what it cost, `reused` the answers taken from an earlier check.
+
+    The cell re-designs after every scan (the scene it sees is never exactly the one the
+    simulation predicted), and each design checks the same later moves again on scenes a
+    millimetre apart. An answer is reused for a scene and a placement within REUSE_MM and
+    REUSE_DEG of one already checked, from the same start joints: a plan does not hinge on a
+    millimetre, and the planner node plans the move for real before it runs."""
+
+    REUSE_MM, REUSE_DEG, REUSE_RAD = 3.0, 2.0, 0.005
+    MEMORY = 256
 
     def __init__(self, seed: int = 0, repair: bool = True):
         self.planner = MotionPlanner(seed=seed, repair=repair).planner
-        self.checks = self.failed = 0
+        self.checks = self.failed = self.reused = 0
         self.seconds = 0.0
+        self._memo: list = []        # (ids, positions, rotations, placement, joints, answer), newest last
 
     def __call__(self, scene, placement) -> bool:
+        ids = tuple(b.id for b in scene.blocks)
+        pos = np.array([b.pos for b in scene.blocks], float)
+        rots = [quat_to_matrix(b.quat) for b in scene.blocks]
+        pl = np.array([placement.y, placement.z, placement.theta], float)
+        joints = None if scene.joints is None else np.asarray(scene.joints, float)
+        for m in reversed(self._memo):
+            if self._same(m, ids, pos, rots, placement.index, pl, joints):
+                self.reused += 1
+                return m[-1]
         t0 = time.perf_counter()
         ok = bool(self.planner.plan(scene, placement, q_start=scene.joints).ok)
         self.seconds += time.perf_counter() - t0
         self.checks += 1
         self.failed += not ok
+        self._memo = self._memo[-(self.MEMORY - 1):] + [(ids, pos, rots, placement.index, pl, joints, ok)]
         return ok
+
+    def _same(self, m, ids, pos, rots, index, pl, joints) -> bool:
+        mids, mpos, mrots, mindex, mpl, mjoints, _ = m
+        if mids != ids or mindex != index or (mjoints is None) != (joints is None):
+            return False
+        mm, rad = self.REUSE_MM / 1000.0, np.radians(self.REUSE_DEG)
+        if np.abs(mpl[:2] - pl[:2]).max() > mm or abs(mpl[2] - pl[2]) > rad or np.abs(mpos - pos).max() > mm:
+            return False
+        if joints is not None and np.abs(mjoints - joints).max() > self.REUSE_RAD:
+            return False
+        # as solids: a perceived block may carry its marker on another face than the simulated one
+        return all(block_angle(a, b) <= rad for a, b in zip(mrots, rots))
