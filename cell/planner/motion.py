@@ -103,6 +103,7 @@ class CollisionChecker:
         self._held_pq = None                  # block pose in the flange frame
         self._off_pairs: list = []
         self.checks = 0
+        self._clear: dict = {}                # body -> distance the arm keeps from it (see keep_clear)
         index = dict(robot.link, link_base=-1)
         self.self_pairs = [(index[a], index[b]) for a, b in SELF_PAIRS]
         self.links = [-1] + list(range(self.p.getNumJoints(self.body)))
@@ -128,6 +129,7 @@ class CollisionChecker:
     def sync(self, scene: Scene):
         """Make the planning world hold the scene's cliffs and blocks (poses only)."""
         self.detach()
+        self.release_clear()
         self.w.load_scene(scene, redraw_restitution=False, recreate=False)
         self._filter_obstacles()
 
@@ -221,7 +223,33 @@ class CollisionChecker:
             for c in p.getContactPoints(bodyA=self.camera):
                 if c[2] != body and c[8] < -self.robot_margin:
                     return f"camera vs body {c[2]}"
+        for b, d in self._clear.items():
+            for part in (body, self.camera):
+                if part is not None and p.getClosestPoints(part, b, d):
+                    return f"{'camera' if part == self.camera else 'arm'} within {1000 * d:.1f} mm of body {b}"
         return self._self_collision(boxes)
+
+    def keep_clear(self, q_start, clearance: float):
+        """From q_start on, the arm and camera keep `clearance` from every block, or the distance
+        they have at q_start where that is less: a motion away from blocks that rest where the cell
+        only expects them (a released block settles a millimetre off) never comes closer."""
+        self.release_clear()
+        p, body = self.p, self.body
+        p.resetJointStatesMultiDof(body, self.robot.arm_joints, [[float(v)] for v in q_start])
+        if self.camera is not None:
+            fpos, fquat = p.getLinkState(body, self.robot.flange, computeForwardKinematics=True)[4:6]
+            p.resetBasePositionAndOrientation(self.camera, *p.multiplyTransforms(fpos, fquat, *self._camera_pq))
+        for b in self.w.blocks:
+            if b == (None if self.held is None else self.w.blocks[self.held]):
+                continue
+            near = [c[8] for part in (body, self.camera) if part is not None
+                    for c in p.getClosestPoints(part, b, clearance)]
+            d = min([clearance, *near])
+            if d > 1e-4:
+                self._clear[b] = d - 1e-4
+
+    def release_clear(self):
+        self._clear = {}
 
     def outside_fence(self, q) -> str | None:
         """Which part of the arm at q (a link, the camera, the held block) leaves the fence,

@@ -32,6 +32,9 @@ MIN_TARGET_Z = 0.045      # docs/reference.md §7: targets lower than this are r
 LIFT = 0.05               # m up from the grasp before the transfer
 PRE_PLACE = (0.07, 0.05)  # m above the place pose (the lower one near the edge of the reach)
 RETREAT = (0.07, 0.05)    # m up (or back along the approach) from the place pose after the release
+# m the way home keeps from every block: the placed one rests where physics put it, not exactly
+# where it was planned (a path planned 0.2 mm past it grazed it in the gate's twin)
+HOME_CLEARANCE = 0.005
 OFFSET_MARGIN = 0.03      # an off-centre grasp keeps the pads (3 cm wide) this far inside the ends
 
 
@@ -274,7 +277,11 @@ class PickPlacePlanner:
         segs.append(Segment("release", None, "open"))
         ck.detach(*placed)
         segs.append(Segment("lift", self._phase("lift", [q_place, q_retreat], stats), None))
-        segs.append(Segment("home", self._phase("home", [q_retreat, q_home], stats), None))
+        ck.keep_clear(q_retreat, HOME_CLEARANCE)
+        try:
+            segs.append(Segment("home", self._phase("home", [q_retreat, q_home], stats), None))
+        finally:
+            ck.release_clear()
         stats["grasp"] = g.name
         stats["place_symmetry"] = NAMES[j]
         return PlanResult(True, None, None, segs, stats, ins, g.block_in_hand, placed=placed)

@@ -253,9 +253,6 @@ def test_execute_msg_plays_segments_publishes_state_and_stops_on_the_estop_event
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="passes alone and with tests/drivers; in the whole suite the gate's "
-                   "collision stage finds the home path grazing the placed block (link 8 vs the block) - "
-                   "an order dependence not yet found")
 def test_pick_and_place_through_the_real_sdk_with_the_twin_following(emulator):
     """fetch, close (held: the payload changes), transfer, release, lift, home: each segment
     through the gate (dry run on the twin that did the previous ones), on the emulated arm."""
