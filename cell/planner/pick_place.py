@@ -270,8 +270,7 @@ class PickPlacePlanner:
         stats["time_ik"] = stats.get("time_ik", 0.0) + time.perf_counter() - ti
         # then the paths, in order, each in its own held-block state
         ck.sync(scene)
-        segs = [Segment("fetch", self._phase("fetch", [q0, g.q_pre, g.q_grasp], stats), None),
-                Segment("close", None, "close")]
+        segs = [Segment("fetch", self._fetch(q0, g, stats), None), Segment("close", None, "close")]
         ck.attach(i, g.block_in_hand, self._rest_at(ins, g))
         segs.append(Segment("transfer", self._phase("transfer", [g.q_grasp, q_lift, q_pre, q_place], stats), None))
         segs.append(Segment("release", None, "open"))
@@ -285,6 +284,18 @@ class PickPlacePlanner:
         stats["grasp"] = g.name
         stats["place_symmetry"] = NAMES[j]
         return PlanResult(True, None, None, segs, stats, ins, g.block_in_hand, placed=placed)
+
+    def _fetch(self, q0, g: Grasp, stats) -> Trajectory:
+        """To the grasp; from a scan pose whose way there fails, by way of home (where every
+        pick-and-place ends, and from where the design search checked this one)."""
+        try:
+            return self._phase("fetch", [q0, g.q_pre, g.q_grasp], stats)
+        except _Fail:
+            home = self.robot.home_q()
+            if np.max(np.abs(np.asarray(q0, float) - home)) <= 1e-6:
+                raise
+            stats["fetch_via_home"] = True
+            return self._phase("fetch", [q0, home, g.q_pre, g.q_grasp], stats)
 
     def _phase(self, phase, goals, stats) -> Trajectory:
         """Path through the goals (each leg: straight line or RRT-Connect), timed, checked."""

@@ -117,3 +117,28 @@ def test_bench_plan_takes_its_instructions_from_the_shipped_designer():
     for (sa, ia, ka), (sb, ib, kb) in zip(a, b):
         assert ia == ib and ka == kb and len(sa.blocks) == 7
         assert 0 <= ia[0] < 7 and np.isfinite(ia[1]).all()
+
+
+def test_a_fetch_that_fails_from_a_scan_pose_goes_by_way_of_home(planner, simple_scene, monkeypatch):
+    """From a scan pose the straight way to a grasp can fail where the way from home (the one
+    the design search checked) does not: the fetch then passes through home."""
+    from cell.planner import pick_place
+    home = planner.robot.home_q()
+    view = home + np.array([0.4, 0.2, 0.0, -0.2, 0.0, 0.1, 0.0])
+    real_phase = pick_place.PickPlacePlanner._phase
+    legs = []
+
+    def phase(self, name, goals, stats):
+        if name == "fetch":
+            legs.append(len(goals))
+            if not any(np.allclose(g, home) for g in goals[1:]):      # only a way through home works
+                raise pick_place._Fail("fetch", Failure.TIMING_FAILED, "collision at t=2.2 s")
+        return real_phase(self, name, goals, stats)
+
+    monkeypatch.setattr(pick_place.PickPlacePlanner, "_phase", phase)
+    r = planner.plan(simple_scene, Placement(0, 0.45, 0.1, math.pi / 2), q_start=view)
+    assert r.ok and r.stats.get("fetch_via_home") and 4 in legs
+    fetch = next(s for s in r.segments if s.name == "fetch").trajectory
+    assert np.allclose(fetch.q[0], view) and np.min(np.abs(fetch.q - home).max(axis=1)) < 1e-6
+    r = planner.plan(simple_scene, Placement(0, 0.45, 0.1, math.pi / 2), q_start=home)
+    assert not r.ok and r.phase == "fetch"              # from home itself there is no other way
