@@ -10,6 +10,7 @@ import numpy as np
 from cell.core.geometry import block_angle
 from cell.core.messages import TrajectoryMsg
 from cell.core.scene import quat_to_matrix
+from cell.planner.failures import Failure
 from cell.planner.pick_place import PickPlacePlanner, PlanResult, Segment
 from cell.planner.timing import Trajectory
 
@@ -83,6 +84,10 @@ class MotionPlanner:
     def plan(self, scene, placement, step: int) -> TrajectoryMsg:
         t0 = time.perf_counter()
         result = self.planner.plan(scene, placement, q_start=scene.joints)
+        if not result.ok and result.failure == Failure.NO_PATH_IN_TIME:
+            # RRT ran out of its time, which a loaded host makes likely: one more draw before the
+            # cell counts it as a refusal (with the designer out of moves, a refusal can end a build)
+            result = self.planner.plan(scene, placement, q_start=scene.joints)
         return plan_to_msg(result, step, time.perf_counter() - t0)
 
 
