@@ -133,12 +133,13 @@ def simulated_build(bus: Bus, ticks: int):
         world.close()
 
 
-def recorder_overhead(build=simulated_build, ticks: int = 1500, repeats: int = 5, where: str = "thread") -> dict:
+def recorder_overhead(build=simulated_build, ticks: int = 1500, repeats: int = 5, where: str = "thread",
+                      bar=None) -> dict:
     """A/B of build(bus, ticks) without and with a Recorder (interleaved, minimum of the repeats).
     where="thread": the recorder subscribes on the build's own session (all components in one
     process, the default); "process": `python -m cell.runtime.recorder` in another process, connected
     over loopback TCP. The CPU time is the build process's. Returns overheads in % and the
-    per-message cost."""
+    per-message cost. `bar` (a Progress) counts the 2 x repeats measured runs."""
     runs = {"without": [], "with": []}
     with tempfile.TemporaryDirectory() as d:
         bus = Bus.open(listen=["tcp/127.0.0.1:0"], adminspace=True) if where == "process" else Bus.open()
@@ -152,6 +153,8 @@ def recorder_overhead(build=simulated_build, ticks: int = 1500, repeats: int = 5
                     runs[mode].append((time.process_time() - c0, time.perf_counter() - w0))
                     if rec is not None:
                         rec.stop(ticks)
+                    if bar is not None:
+                        bar.update(extra=where)
         finally:
             bus.close()
     # the minimum over repeats: other load on the machine only ever adds time
@@ -242,15 +245,22 @@ def delivery_cost(n: int = 20000, rounds: int = 5) -> float:
     return max(0.0, statistics.median(diffs))
 
 
-def build_overhead(pairs: int = 2, log=None) -> dict:
-    """The recorder on real seed-3 twin builds: A/B per interleaved pair, and the accounted cost."""
+def build_overhead(pairs: int = 2, log=None, bar=None) -> dict:
+    """The recorder on real seed-3 twin builds: A/B per interleaved pair, and the accounted cost.
+    `bar` (a Progress) counts the 1 + 2 x pairs builds, the warm-up first."""
     import statistics
     pr = []
     with tempfile.TemporaryDirectory() as d:
         _real_build(True, f"{d}/warm-up.mcap")         # imports, caches, first worlds: not measured
+        if bar is not None:
+            bar.update()
         for k in range(pairs):
             order = (False, True) if k % 2 == 0 else (True, False)
-            got = {rec: _real_build(rec, f"{d}/r{k}.mcap") for rec in order}
+            got = {}
+            for rec in order:
+                got[rec] = _real_build(rec, f"{d}/r{k}.mcap")
+                if bar is not None:
+                    bar.update()
             pr.append(got)
             if log:
                 a, b = got[False], got[True]
@@ -288,7 +298,10 @@ def run(args) -> int:
           f"{dr['file_mb_per_s']:.2f} MB/s file out ({dr['bytes_per_msg']:.0f} B/msg)")
     print(f"  over bus {ob['recorded_per_s']:>7} msg/s recorded ({ob['recorded']}/{ob['sent']})")
     print(f"recorder overhead on a simulated twin build: {args.repeats} x A/B of {args.ticks} ticks ...", flush=True)
-    ov = {w: recorder_overhead(ticks=args.ticks, repeats=args.repeats, where=w) for w in ("thread", "process")}
+    from cell.core.progress import Progress
+    wheres = ("thread", "process")
+    with Progress("bench bus", len(wheres) * 2 * args.repeats, "runs") as bar:
+        ov = {w: recorder_overhead(ticks=args.ticks, repeats=args.repeats, where=w, bar=bar) for w in wheres}
     per_msg = recorder_cpu_probe()
     for w, o in ov.items():
         print(f"  recorder in {'the same process' if w == 'thread' else 'its own process'}: build CPU "
@@ -304,7 +317,8 @@ def run(args) -> int:
     if args.build_pairs > 0:
         print(f"recorder overhead on real twin builds (scripted, seed 3): warm-up + {args.build_pairs} "
               f"interleaved pairs ...", flush=True)
-        bo = build_overhead(args.build_pairs, log=lambda m: print(m, flush=True))
+        with Progress("bench bus", 1 + 2 * args.build_pairs, "builds") as bar:
+            bo = build_overhead(args.build_pairs, log=lambda m: print(m, flush=True), bar=bar)
         print(f"  accounted: {bo['accounted_overhead_pct']:.2f} % of the build's CPU (recorder "
               f"{', '.join(f'{x:.3f}' for x in bo['recorder_cpu_s'])} s + delivery {bo['delivery_us_per_message']:.1f} "
               f"us/msg; goal <= {GOAL_OVERHEAD_PCT:g} %); A/B {', '.join(f'{x:+.1f}' for x in bo['ab_cpu_overhead_pct'])} %"

@@ -43,7 +43,7 @@ def _support_z(world: World, i: int, y: float, quat, length: float) -> float:
     return max((h[3][2] for h in hits if h[0] >= 0), default=0.0)
 
 
-def _make_set(n: int, seed: int):
+def _make_set(n: int, seed: int, bar=None):
     """Placements: (start state, block index, pos, quat, kind). Start states are built in the
     reference world from a few resting placements, so the set holds partial structures."""
     rng = np.random.default_rng(seed)
@@ -66,6 +66,8 @@ def _make_set(n: int, seed: int):
             pl = decode((int(rng.integers(1, len(world.blocks) + 1)), *rng.integers(0, N_BINS, 3)))
             i, pos, quat = pl.index, pl.pos, pl.quat
         cases.append((state, i, pos, quat, kind))
+        if bar is not None:
+            bar.update(extra="making the set")
     world.close()
     return cases
 
@@ -104,7 +106,7 @@ def _stable(world, start_poses, i, pos, quat) -> bool:
     return True
 
 
-def _run(world: World, cases, with_robot_reset: bool):
+def _run(world: World, cases, with_robot_reset: bool, bar=None, name=""):
     out = []
     for state, i, pos, quat, _ in cases:
         world.set_state(state)
@@ -119,6 +121,8 @@ def _run(world: World, cases, with_robot_reset: bool):
         dt = time.perf_counter() - t0
         out.append(dict(ms=dt * 1e3, sub=sub, success=bool(counts.all()), heights=heights,
                         stable=_stable(world, start, i, pos, quat)))
+        if bar is not None:
+            bar.update(extra=name)
     return out
 
 
@@ -145,11 +149,14 @@ def run(args) -> int:
     from cell.core.errors import UsageError
     if args.placements < 2:
         raise UsageError("--placements: need at least 2")
-    cases = _make_set(args.placements, args.seed)
-    ref_world = World(profile=REFERENCE, full=True, seed=args.seed)
-    fast_world = World(profile=FAST, full=False, seed=args.seed)
-    ref = _run(ref_world, cases, with_robot_reset=ref_world.robot is not None)
-    fast = _run(fast_world, cases, with_robot_reset=False)
+    from cell.core.progress import Progress
+    # a placement counts three times: made in the reference world, then settled in each of the two
+    with Progress("bench env", 3 * args.placements, "placements") as bar:
+        cases = _make_set(args.placements, args.seed, bar)
+        ref_world = World(profile=REFERENCE, full=True, seed=args.seed)
+        fast_world = World(profile=FAST, full=False, seed=args.seed)
+        ref = _run(ref_world, cases, with_robot_reset=ref_world.robot is not None, bar=bar, name="reference")
+        fast = _run(fast_world, cases, with_robot_reset=False, bar=bar, name="fast")
     report = dict(placements=len(cases))
     for name, sel in (("", None), ("_resting", "resting"), ("_random", "random")):
         idx = [k for k, c in enumerate(cases) if sel is None or c[4] == sel]

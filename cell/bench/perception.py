@@ -196,18 +196,21 @@ def run(args) -> int:
     poses = scan_poses()
     t_render = 0.0
     t_start = time.perf_counter()
+    from cell.core.progress import Progress
     try:
-        for k in range(args.scenes):
-            truth = sample_task(rng)
-            world.load_scene(truth)
-            truth = world.read_scene()
-            t0 = time.perf_counter()
-            renders = [cam.render(T) for T in poses]
-            t_render += time.perf_counter() - t0
-            reps = [m.scan(k, cam, poses, renders, truth, cfg, args.direct) for m in models]
-            if not args.json:
-                print(f"scene {k:3d}: {len(truth.blocks)} blocks, gap {truth.gap * 100:5.1f} cm | "
-                      + " | ".join(f"{m.name}: {_scene_line(r)}" for m, r in zip(models, reps)), flush=True)
+        with Progress("bench perception", args.scenes, "scenes") as bar:
+            for k in range(args.scenes):
+                truth = sample_task(rng)
+                world.load_scene(truth)
+                truth = world.read_scene()
+                t0 = time.perf_counter()
+                renders = [cam.render(T) for T in poses]
+                t_render += time.perf_counter() - t0
+                reps = [m.scan(k, cam, poses, renders, truth, cfg, args.direct) for m in models]
+                if not args.json:
+                    print(f"scene {k:3d}: {len(truth.blocks)} blocks, gap {truth.gap * 100:5.1f} cm | "
+                          + " | ".join(f"{m.name}: {_scene_line(r)}" for m, r in zip(models, reps)), flush=True)
+                bar.update()
     finally:
         cam.close()
         world.close()

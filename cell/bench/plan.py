@@ -216,24 +216,26 @@ def run(args) -> int:
                             grasp_offsets=offsets, repair=args.repair)
     ref = None if args.no_reference else PickPlacePlanner(robot, REFERENCE_SETTINGS, rate=args.rate, seed=args.seed)
     arm = None if args.no_twin else TwinArm(release_sigma=args.release_sigma, seed=args.seed, home=robot.home_q())
+    from cell.core.progress import Progress
     res_ours, res_ref, errs, exec_fail, exec_detail = [], [], [], {}, []
-    for scene, ins, kind in cases:
-        r = ours.plan(scene, ins)
-        res_ours.append(r)
-        if ref is not None:
-            res_ref.append(ref.plan(scene, ins))
-        if arm is None or not r.ok:
-            continue
-        arm.world.load_scene(scene)
-        arm.clear_error()
-        arm.connect(robot.home_q())
-        ex = execute_plan(arm, r)
-        if not ex.ok:
-            exec_fail[f"{ex.phase}:{ex.error.name}"] = exec_fail.get(f"{ex.phase}:{ex.error.name}", 0) + 1
-            exec_detail.append(f"{kind} {ex.phase}: {ex.detail}")
-            continue
-        pos, quat = arm.p.getBasePositionAndOrientation(arm.world.blocks[ins[0]])
-        errs.append((kind, *pose_error(pos, quat, r.instruction.pos, r.instruction.quat)))
+    with Progress("bench plan", len(cases), "instructions") as bar:
+        for scene, ins, kind in cases:
+            r = ours.plan(scene, ins)
+            res_ours.append(r)
+            if ref is not None:
+                res_ref.append(ref.plan(scene, ins))
+            if arm is not None and r.ok:
+                arm.world.load_scene(scene)
+                arm.clear_error()
+                arm.connect(robot.home_q())
+                ex = execute_plan(arm, r)
+                if ex.ok:
+                    pos, quat = arm.p.getBasePositionAndOrientation(arm.world.blocks[ins[0]])
+                    errs.append((kind, *pose_error(pos, quat, r.instruction.pos, r.instruction.quat)))
+                else:
+                    exec_fail[f"{ex.phase}:{ex.error.name}"] = exec_fail.get(f"{ex.phase}:{ex.error.name}", 0) + 1
+                    exec_detail.append(f"{kind} {ex.phase}: {ex.detail}")
+            bar.update()
     kinds = tuple(dict.fromkeys(c[2] for c in cases))
     report = dict(instructions=len(cases), source=args.source, kinds={k: sum(c[2] == k for c in cases) for k in kinds})
     if args.source == "policy":

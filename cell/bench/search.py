@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -203,18 +202,20 @@ def run(args) -> int:
     t0 = time.monotonic()
     results = []
     initargs = (args.policy, args.seed, args.horizon, not args.no_reference, args.low_level)
-    if args.jobs <= 1:
-        _init(*initargs)
-        for j, job in enumerate(jobs):
-            results.append(_job(job))
-            _progress(j + 1, len(jobs), t0, args.json)
-    else:
-        import multiprocessing as mp
-        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
-        with ctx.Pool(args.jobs, initializer=_init, initargs=initargs) as pool:
-            for j, res in enumerate(pool.imap_unordered(_job, jobs)):
-                results.append(res)
-                _progress(j + 1, len(jobs), t0, args.json)
+    from cell.core.progress import Progress
+    with Progress("bench search", len(jobs), "designs") as bar:
+        if args.jobs <= 1:
+            _init(*initargs)
+            for job in jobs:
+                results.append(_job(job))
+                bar.update()
+        else:
+            import multiprocessing as mp
+            ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+            with ctx.Pool(args.jobs, initializer=_init, initargs=initargs) as pool:
+                for res in pool.imap_unordered(_job, jobs):
+                    results.append(res)
+                    bar.update()
     wall = time.monotonic() - t0
 
     by = {}
@@ -276,11 +277,6 @@ def _count(xs):
     for x in xs:
         c[str(x)] = c.get(str(x), 0) + 1
     return c
-
-
-def _progress(j, n, t0, quiet):
-    if j == n or j % 10 == 0:
-        print(f"[bench search] {j}/{n} designs, {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
 
 
 def _command(args) -> str:

@@ -25,7 +25,7 @@ VERBS = {
     "doctor": "check the cell before a run: config, arm, camera, calibration, policy, bus, disk",
     "arm": "the xArm controller's pending codes: `cell arm clear --ip IP` clears them (after a check)",
     "serve": "run one cell component alone on the bus",
-    "bench": "benchmarks: env, plan, bus, perception",
+    "bench": "benchmarks: env, plan, bus, perception, search, builds",
     "task": "sample a task, build the twin, render it to a PNG and print the task",
 }
 
