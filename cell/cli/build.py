@@ -149,7 +149,7 @@ def run(args) -> int:
     if args.step and args.yes:
         raise UsageError("--step and --yes: one asks the operator before each move, the other never asks")
     continues = _continuation(args)
-    scene = scene_from_args(args) if continues is None else continues.last
+    scene = scene_from_args(args) if continues is None else continues.start
     from cell.core.tasks import cannot_span
     why = cannot_span(scene.lengths, scene.gap)
     if why:

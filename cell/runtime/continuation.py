@@ -33,6 +33,18 @@ class Continuation:
     seed: int = 0
     low_level: str = "motion"
     arm: str = "twin"
+    executed: bool = False          # the pending instruction's execution had begun when the build stopped
+
+    @property
+    def start(self) -> Scene:
+        """The scene the continued build's twin starts from, before the first scan: the last one
+        scanned, with the block of a move that had begun at its target (the arm stopped at or
+        after the release, or holding it there). The twin the safety gate dry-runs the first
+        scan's motions on must hold that block where the arm may have left it, not in its slot."""
+        if self.pending is None or not self.executed:
+            return self.last
+        from cell.runtime.scanner import Scanner
+        return Scanner.expect(self.last, self.pending)
 
 
 def read_continuation(path: str) -> Continuation:
@@ -60,13 +72,16 @@ def read_continuation(path: str) -> Continuation:
         raise UsageError(f"--continue {path}: holds no scanned scene to continue from")
     last = scans[-1].msg.to_scene()
     later = [r.msg for r in rec.of(Instruction) if r.t >= scans[-1].t and not r.msg.done]
+    from cell.core.messages import Status
+    executed = bool(later) and any(r.msg.stage == "execute" and r.msg.step == later[-1].step and r.t >= scans[-1].t
+                                   for r in rec.of(Status))
     placed = placed_in(task, last)
     designer = str(run.get("designer") or "search")
     if designer == "scripted":
         designer = "search"            # the scripted plan would move placed blocks; the search keeps them
     return Continuation(path, task, last, placed, later[-1] if later else None, designer,
                         run.get("policy_path") or None, int(run.get("seed") or 0),
-                        str(run.get("low_level") or "motion"), str(run.get("arm") or "twin"))
+                        str(run.get("low_level") or "motion"), str(run.get("arm") or "twin"), executed)
 
 
 def placed_in(task: Scene, scene: Scene) -> list:

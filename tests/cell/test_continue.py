@@ -60,3 +60,16 @@ def test_continue_refuses_a_file_that_is_no_build_recording(tmp_path):
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "--continue" in err
     rc, _, err = cell("build", "--twin", "--continue", tmp_path / "missing.mcap")
     assert rc == 2 and "no such recording" in err
+
+
+def test_the_twin_starts_with_the_block_of_a_move_under_way_at_its_target():
+    """Stopped after the last scan with a move begun: the gate's twin must hold that block where
+    the arm may have left it (a dry run of the first scan's motion against a twin with the block
+    back in its slot passed the arm through it); a move never begun leaves the scene as scanned."""
+    from cell.runtime.continuation import Continuation
+    last = make_scene([0.2, 0.25, 0.3], gap=0.3)
+    ins = Instruction(block_id=last.blocks[1].id, index=1, y=0.52, z=0.226, theta=0.0, step=2, source="search")
+    begun = Continuation("r.mcap", last, last, pending=ins, executed=True).start
+    assert begun.blocks[1].pos[1:] == (0.52, 0.226) and begun.blocks[0].pos == last.blocks[0].pos
+    assert Continuation("r.mcap", last, last, pending=ins, executed=False).start is last
+    assert Continuation("r.mcap", last, last).start is last
