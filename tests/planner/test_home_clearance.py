@@ -1,6 +1,5 @@
 """The way home keeps its distance from the blocks: a placed block settles where physics puts
 it, a millimetre from where it was planned, and a path planned to graze it hits it."""
-import numpy as np
 
 from cell.planner.pick_place import HOME_CLEARANCE, PickPlacePlanner
 
