@@ -1,7 +1,9 @@
 """How far the arm lags the trajectory the driver streams: the tracking error the driver reads
 every TRACK_EVERY samples (measured joints against the nearest of the last samples sent), over
-planned pick-and-place motions on held-out headline tasks, at each speed asked for. Its figures
-set cell/drivers/xarm.py's TRACK_TOL.
+planned pick-and-place motions on held-out headline tasks, at each speed asked for, in radians
+and in metres off the planned sweep (every joint frame and the TCP against the nearest recent
+sample). Its figures set cell/drivers/xarm.py's TRACK_TOL and CART_TRACK_TOL, which is the
+planner's LINK_PAD.
 
     python -m cell.bench.tracking [--ip IP] [--tasks 3] [--speeds 0.3,1.0] [--json]
 
@@ -24,9 +26,10 @@ SEED_BASE = 880_000          # held-out tasks: no benchmark or training seed lie
 
 def measure(tasks: int, speeds: list, ip: str | None = None) -> dict:
     from cell.core.tasks import HEADLINE, TaskConfig, task_from_seed
-    from cell.drivers.xarm import TRACK_TOL
+    from cell.drivers.xarm import CART_TRACK_TOL, TRACK_TOL
     cfg = TaskConfig(n_choices=(HEADLINE["n_blocks"],), gap_range=HEADLINE["gap_range"])
     errs = {s: [] for s in speeds}
+    cart = {s: [] for s in speeds}
     moves = dict.fromkeys(speeds, 0)
     for k in range(tasks):
         scene = task_from_seed(SEED_BASE + k, cfg)
@@ -37,24 +40,33 @@ def measure(tasks: int, speeds: list, ip: str | None = None) -> dict:
             emu = XArmEmulator(free_loopback(), scene=scene, scene_port=None).start()
         try:
             for speed in speeds:
-                e, m = _one_task(emu.host if emu else ip, scene, speed)
+                e, c, m = _one_task(emu.host if emu else ip, scene, speed)
                 errs[speed] += e
+                cart[speed] += c
                 moves[speed] += m
         finally:
             if emu is not None:
                 emu.close()
                 emu.controller.close()
-    out = {"tolerance_now": TRACK_TOL, "speeds": {}}
+    out = {"tolerance_now": TRACK_TOL, "cartesian_tolerance_now": CART_TRACK_TOL, "speeds": {}}
     for speed in speeds:
-        e = np.asarray(errs[speed])
+        e, c = np.asarray(errs[speed]), np.asarray(cart[speed])
         out["speeds"][str(speed)] = dict(motions=moves[speed], reads=len(e),
                                          median=float(np.median(e)) if len(e) else None,
                                          p99=float(np.percentile(e, 99)) if len(e) else None,
-                                         max=float(e.max()) if len(e) else None)
+                                         max=float(e.max()) if len(e) else None,
+                                         cartesian_median=float(np.median(c)) if len(c) else None,
+                                         cartesian_p99=float(np.percentile(c, 99)) if len(c) else None,
+                                         cartesian_max=float(c.max()) if len(c) else None)
     worst = max((v["max"] for v in out["speeds"].values() if v["max"] is not None), default=None)
     # three times the worst lag seen, never under 0.01 rad: a measured joint that far off the
     # stream is no lag, the arm is somewhere it was not sent
     out["tolerance_suggested"] = None if worst is None else max(0.01, math.ceil(3 * worst / 0.005) * 0.005)
+    # off the planned sweep in metres (every joint frame and the TCP): the planner's LINK_PAD
+    # (= the driver's CART_TRACK_TOL) has to stay above the worst, with room to spare
+    worst_c = max((v["cartesian_max"] for v in out["speeds"].values() if v["cartesian_max"] is not None), default=None)
+    out["cartesian_worst"] = worst_c
+    out["cartesian_margin"] = None if not worst_c else CART_TRACK_TOL / worst_c
     return out
 
 
@@ -68,23 +80,25 @@ def _one_task(ip: str, scene, speed: float) -> tuple:
     from cell.planner.service import MotionPlanner
     drv = XArmDriver(ip, fence=load_config().fence)
     drv.connect()
-    errs, moves = [], 0
+    errs, cart, moves = [], [], 0
     try:
         scene = scene.copy()
         scene.joints = list(drv.state().joints)
         pl, _ = ClosedLoop(scene).next(scene)
-        msg = MotionPlanner(seed=0).plan(scene, pl, step=0) if pl is not None else None
+        from cell.planner.robot import LINK_PAD
+        msg = MotionPlanner(seed=0, link_pad=LINK_PAD).plan(scene, pl, step=0) if pl is not None else None
         if msg is None or not msg.ok:
-            return errs, moves
+            return errs, cart, moves
         for seg in segments_of(msg, drv.limits):
             if seg.trajectory is not None and len(seg.trajectory) > 1:
                 drv.execute(scale_time(seg.trajectory, speed))
                 errs += drv.last_stats.get("track_errors", [])
+                cart += drv.last_stats.get("track_cartesian", [])
                 moves += 1
         drv.home()
     finally:
         drv.close()
-    return errs, moves
+    return errs, cart, moves
 
 
 def main(argv=None) -> int:
@@ -110,8 +124,13 @@ def main(argv=None) -> int:
     for s, v in out["speeds"].items():
         if v["reads"]:
             print(f"speed {s}: {v['motions']} motions, {v['reads']} reads: tracking error median {v['median']:.4f} "
-                  f"rad, p99 {v['p99']:.4f}, max {v['max']:.4f}")
+                  f"rad, p99 {v['p99']:.4f}, max {v['max']:.4f}; off the planned sweep median "
+                  f"{v['cartesian_median'] * 1000:.2f} mm, p99 {v['cartesian_p99'] * 1000:.2f}, max "
+                  f"{v['cartesian_max'] * 1000:.2f}")
     print(f"TRACK_TOL now {out['tolerance_now']} rad; three times the worst: {out['tolerance_suggested']} rad")
+    if out["cartesian_worst"]:
+        print(f"CART_TRACK_TOL (= the planner's LINK_PAD) now {out['cartesian_tolerance_now'] * 1000:.1f} mm: "
+              f"{out['cartesian_margin']:.1f} x the worst off the planned sweep, {out['cartesian_worst'] * 1000:.2f} mm")
     return 0
 
 

@@ -62,6 +62,21 @@ def fk_all(q) -> list[np.ndarray]:
     return frames
 
 
+def sweep_points(q) -> np.ndarray:
+    """(9, 3): the joint frames' origins F_1 … F_7 and the TCP in the base frame: where the
+    links run between, and how far the hand reaches."""
+    frames = fk_all(q)
+    tcp = frames[-1] @ np.array([0.0, 0.0, TCP_OFFSET, 1.0])
+    return np.vstack([np.array([F[:3, 3] for F in frames[1:]]), tcp[:3]])
+
+
+def cartesian_deviation(q, path) -> float:
+    """How far (m) the arm at joints q is from the nearest configuration of `path` (K, 7): for
+    each, the largest distance between corresponding sweep points; the least of those."""
+    pts = sweep_points(q)
+    return float(min(np.max(np.linalg.norm(sweep_points(w) - pts, axis=1)) for w in np.atleast_2d(path)))
+
+
 def fk_dh(q) -> np.ndarray:
     """4x4 pose of the flange (F_7) in the base frame for joints q (7,)."""
     return fk_all(q)[-1]

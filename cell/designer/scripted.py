@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from cell.core.scene import BLOCK_HALF_W, CLIFF_HEIGHT, L, Scene, quat_to_matrix, skyline_ray_ys
+from cell.core.scene import BLOCK_HALF_W, CLIFF_HEIGHT, CLIFF_X, L, Scene, quat_to_matrix, skyline_ray_ys
 from cell.designer.spec import Placement
 
 PIER_W = 2 * BLOCK_HALF_W
@@ -136,6 +136,24 @@ def _placements(scene: Scene, lay, joint_gap: float | None) -> list:
     for (_, joint), i in zip(piers if joint_gap != 0 else [], spare):
         out.append(Placement(i, joint, DECK_Z + 2 * BLOCK_HALF_W + 0.001, 0.0))
     return out
+
+
+COVER_OVERLAP = 0.03         # a cover rests this far on the deck each side of its hole
+
+
+def cover_for(scene: Scene, hole, refused=()) -> Placement | None:
+    """A spare block (one still on the table outside the valley; the shortest first, none in
+    `refused`) laid flat across the hole (low, high) in y, on the deck's top; None if no spare
+    is long enough."""
+    lo, hi = hole
+    need = (hi - lo) + 2 * COVER_OVERLAP
+    spare = [i for i, b in enumerate(scene.blocks)
+             if i not in refused and b.pos[2] < 2 * BLOCK_HALF_W and abs(b.pos[0] - CLIFF_X) > 0.1
+             and b.length >= need]
+    if not spare:
+        return None
+    i = min(spare, key=lambda k: scene.blocks[k].length)
+    return Placement(i, (lo + hi) / 2, DECK_Z + 2 * BLOCK_HALF_W + 0.001, 0.0)
 
 
 def explain_infeasible(scene: Scene) -> str:

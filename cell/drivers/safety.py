@@ -312,8 +312,8 @@ class SafetyGate:
         if self._checker is None:
             from cell.core.xarm7 import mount_matrix
             from cell.planner.motion import CollisionChecker
-            from cell.planner.robot import Robot
-            self._robot = Robot(limits=self.limits)
+            from cell.planner.robot import LINK_PAD, Robot
+            self._robot = Robot(limits=self.limits, link_pad=LINK_PAD)     # it guards a real arm
             self._checker = CollisionChecker(self._robot)
             self._checker.mount_camera(mount_matrix(self.config.camera.hand_eye))
         self._checker.fence = (self.fence_min, self.fence_max)

@@ -48,9 +48,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.core.scene import BLOCK_HALF_W, ROBOT_BASE, L
+from cell.core.xarm7 import cartesian_deviation
 from cell.drivers import errors_xarm
 from cell.drivers.base import Arm, ArmState, DriverError, ErrorCode, WarningCode, run_segment
-from cell.planner.robot import Limits
+from cell.planner.robot import LINK_PAD, Limits
 from cell.planner.timing import Trajectory, limit_violation, time_path
 
 log = logging.getLogger(__name__)
@@ -65,6 +66,12 @@ START_TOL = 0.02             # rad: a trajectory must start this close to the ar
 # lag measured (`python -m cell.bench.tracking`: 0.0109 rad at full speed, 0.0034 at 0.3, on the
 # emulated arm; measure a real one with --ip before relying on it)
 TRACK_TOL = 0.035
+# m: no joint frame or the TCP further than this from where the nearest recent sample puts it.
+# The planner keeps every link but the fingers this far from everything (planner/motion.py
+# LINK_PAD), so an arm inside this bound never touches what the plan cleared: 5 mm, about twice
+# the worst off-sweep distance `python -m cell.bench.tracking` measured on the emulated arm
+# (2.6 mm at full speed; measure a real one with --ip before relying on it).
+CART_TRACK_TOL = LINK_PAD
 SETTLE_TOL = 0.002           # rad: the end of a trajectory is reached (blocks are released right after)
 SETTLE_MAX = 0.01            # rad: still this far after SETTLE_TIMEOUT: TRACKING
 SETTLE_TIMEOUT = 2.0         # s
@@ -284,6 +291,7 @@ class XArmDriver(Arm):
         self._lock = threading.RLock()        # one command sequence at a time
         self.last_stats: dict = {}
         self._track_errs: list = []          # tracking errors read during the last servo stream
+        self._track_cart: list = []          # the same reads in metres off the planned sweep
         self.on_step = None                   # callable(XArmState), ~20 Hz while moving (from the report)
 
     @classmethod
@@ -722,7 +730,7 @@ class XArmDriver(Arm):
         period = float(np.median(np.diff(traj.t))) if n > 1 else 0.01
         t0 = start = self.clock()
         late_max, slips, rtt_max, gap_min, sent = 0.0, 0, 0.0, math.inf, 0.0
-        self._track_errs = []
+        self._track_errs, self._track_cart = [], []
         for k in range(n):
             target = t0 + float(traj.t[k])
             self._wait_until(target)
@@ -746,7 +754,7 @@ class XArmDriver(Arm):
             self._step_hook(k)
         self.last_stats = dict(mode="servo", samples=n, period=period, start=start, duration=self.clock() - start,
                                late_max=late_max, slips=slips, rtt_max=rtt_max, min_interval=gap_min,
-                               track_errors=list(self._track_errs))
+                               track_errors=list(self._track_errs), track_cartesian=list(self._track_cart))
 
     def _stream_online(self, traj: Trajectory):
         """Mode 6: the samples as targets of the controller's online planner (kept for comparison)."""
@@ -783,6 +791,13 @@ class XArmDriver(Arm):
             self.error, self.error_detail = ErrorCode.TRACKING, f"{err:.3f} rad off at t={traj.t[k]:.2f} s"
             raise XArmError(ErrorCode.TRACKING, f"the arm is {err:.3f} rad off the trajectory at "
                             f"t={traj.t[k]:.2f} s; stopped")
+        cart = cartesian_deviation(q, window)
+        self._track_cart.append(cart)
+        if cart > CART_TRACK_TOL:
+            self._halt()
+            self.error, self.error_detail = ErrorCode.TRACKING, f"{cart * 1000:.1f} mm off at t={traj.t[k]:.2f} s"
+            raise XArmError(ErrorCode.TRACKING, f"the arm is {cart * 1000:.1f} mm off its planned sweep at "
+                            f"t={traj.t[k]:.2f} s (the planner's clearance is {LINK_PAD * 1000:.0f} mm); stopped")
 
     def _settle(self, traj: Trajectory):
         goal = traj.q[-1]

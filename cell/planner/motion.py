@@ -24,6 +24,7 @@ from cell.core.xarm7 import TCP_OFFSET
 from cell.planner.failures import Failure, PlanFailure
 from cell.planner.frames import pos_quat
 from cell.planner.robot import DOF, Robot
+from cell.sim_twin.world import UNPADDED
 
 # where a held block rests (pick and place) it may sink this far into its support or a
 # neighbour: designer targets are binned (DesignEnv's "clearance" low level reads it too)
@@ -106,6 +107,11 @@ class CollisionChecker:
         self._clear: dict = {}                # body -> distance the arm keeps from it (see keep_clear)
         index = dict(robot.link, link_base=-1)
         self.self_pairs = [(index[a], index[b]) for a, b in SELF_PAIRS]
+        # the planning world's links are grown by its link_pad (not the fingers): between two
+        # of the arm's own links that padding is no collision, only a real overlap is
+        pad = getattr(self.w, "link_pad", 0.0)
+        self._pair_allow = {(index[a], index[b]): pad * ((a not in UNPADDED) + (b not in UNPADDED))
+                            for a, b in SELF_PAIRS}
         self.links = [-1] + list(range(self.p.getNumJoints(self.body)))
         for link in self.links:
             self.p.setCollisionFilterGroupMask(self.body, link, ROBOT, ENV | HELD)
@@ -120,7 +126,8 @@ class CollisionChecker:
         T = np.asarray(T_flange_cam, float) @ trans(*CAMERA_CENTRE)
         if self.camera is None:
             from cell.sim_twin.world import p as pybullet
-            shape = self.p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=CAMERA_HALF)
+            pad = getattr(self.w, "link_pad", 0.0)     # the camera keeps the links' margin too
+            shape = self.p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[h + pad for h in CAMERA_HALF])
             self.camera = self.p.createMultiBody(0, shape, -1, (0, 0, -5), (0, 0, 0, 1))
             self.p.setCollisionFilterGroupMask(self.camera, -1, ROBOT, ENV | HELD)
         self._camera_pq = pos_quat(T)
@@ -299,7 +306,7 @@ class CollisionChecker:
                     or alo[2] > bhi[2] or blo[2] > ahi[2]):
                 continue
             for c in p.getClosestPoints(body, body, 0.0, linkIndexA=a, linkIndexB=b):
-                if c[8] < -self.robot_margin:
+                if c[8] < -self.robot_margin - self._pair_allow[a, b]:
                     return f"self: link {a} vs link {b}"
         return None
 

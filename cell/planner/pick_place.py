@@ -91,8 +91,9 @@ class PickPlacePlanner:
 
     def __init__(self, robot: Robot | None = None, settings: PlannerSettings = PlannerSettings(),
                  limits: Limits | None = None, rate: float = DEFAULT_RATE, seed: int = 0,
-                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,), repair: bool | tuple = False):
-        self.robot = robot or Robot(limits=limits or Limits(), seed=seed)
+                 max_time: float = 6.0, grasp_offsets: tuple = (0.0,), repair: bool | tuple = False,
+                 link_pad: float = 0.0):
+        self.robot = robot or Robot(limits=limits or Limits(), seed=seed, link_pad=link_pad)
         self.limits = limits or self.robot.limits
         self.checker = CollisionChecker(self.robot)
         self.motion = MotionPlanner(self.checker, settings, seed)

@@ -32,6 +32,12 @@ HOME_FLANGE = (1.0, 0.3, 0.6)       # docs/reference.md §7: after reset the han
 # |(d3 + d5, a3 + a4)| (the arm stretched); the flange stands d7 from F6, and F6 a6 from F5.
 SHOULDER = np.array([0.0, 0.0, DH[0, 1]])
 ARM_REACH = float(np.hypot(DH[2, 1] + DH[4, 1], DH[2, 0] + DH[3, 0]))
+# m every link but the fingers, and the hand camera, keep from everything when a real arm
+# carries the plan out: its Cartesian tracking bound (drivers/xarm.py CART_TRACK_TOL is this
+# number), so an arm that strays no further from its planned sweep than the driver allows
+# touches nothing the plan cleared. The fingers close on the block they grasp and the held block
+# has its own tolerances (motion.py). The twin's arm follows its plan in simulation: no pad.
+LINK_PAD = 0.005
 IK_POS_TOL = 2e-3
 IK_ANG_TOL = math.radians(2.0)
 
@@ -78,8 +84,8 @@ class Robot:
     """Kinematics and IK of the arm on a planning world (created when not given)."""
 
     def __init__(self, world: World | None = None, limits: Limits = Limits(), seed: int = 0,
-                 ik_iterations: int = 100, ik_refine: int = 4):
-        self.world = world or World(None, REFERENCE, full=True, seed=seed)
+                 ik_iterations: int = 100, ik_refine: int = 4, link_pad: float = 0.0):
+        self.world = world or World(None, REFERENCE, full=True, seed=seed, link_pad=link_pad)
         if self.world.robot is None:
             raise ValueError("the planning world has no robot (build it with full=True)")
         self.p = self.world.p

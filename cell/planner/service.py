@@ -64,14 +64,16 @@ class ExecutablePlan:
 
 class MotionPlanner:
     """PickPlacePlanner on its own planning world, with the workspace fence and the hand camera
-    (`mount`: T_flange_cam, default the config's) in its collision model."""
+    (`mount`: T_flange_cam, default the config's) in its collision model; `link_pad`: the
+    executing arm's Cartesian tracking bound (robot.py LINK_PAD for a real arm, 0 for the twin)."""
 
     # off-centre grasps widen the reach to decks on the cliff tops (cell bench plan: success
     # 0.555 -> 0.685 with them, planning p95 still < 0.5 s)
     GRASP_OFFSETS = (0.0, 0.04, -0.04, 0.07, -0.07)
 
-    def __init__(self, seed: int = 0, fence=None, repair: bool = True, mount=None):
-        self.planner = PickPlacePlanner(seed=seed, grasp_offsets=self.GRASP_OFFSETS, repair=repair)
+    def __init__(self, seed: int = 0, fence=None, repair: bool = True, mount=None, link_pad: float = 0.0):
+        self.planner = PickPlacePlanner(seed=seed, grasp_offsets=self.GRASP_OFFSETS, repair=repair,
+                                        link_pad=link_pad)
         if fence is None:
             from cell.core.config import load_config
             f = load_config().fence
@@ -106,8 +108,8 @@ class PlanCheck:
     REUSE_MM, REUSE_DEG, REUSE_RAD = 3.0, 2.0, 0.005
     MEMORY = 256
 
-    def __init__(self, seed: int = 0, repair: bool = True):
-        self.planner = MotionPlanner(seed=seed, repair=repair).planner
+    def __init__(self, seed: int = 0, repair: bool = True, link_pad: float = 0.0):
+        self.planner = MotionPlanner(seed=seed, repair=repair, link_pad=link_pad).planner
         self.checks = self.failed = self.reused = 0
         self.seconds = 0.0
         self._memo: list = []        # (ids, positions, rotations, placement, joints, answer), newest last

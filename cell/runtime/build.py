@@ -166,9 +166,16 @@ def _designer_node(bus, o: BuildOptions):
     feasible = None
     if o.low_level == "motion" and o.designer != "scripted" and o.search > 1 and o.plan_check:
         from cell.planner.service import PlanCheck
-        feasible = PlanCheck(seed=o.seed)
+        feasible = PlanCheck(seed=o.seed, link_pad=_link_pad(o))
     return DesignerService(bus, o.policy, scripted=(o.designer == "scripted"), search_k=o.search,
                            search_budget=o.budget, seed=o.seed, feasible=feasible, scripted_anchor=anchor)
+
+
+def _link_pad(o: BuildOptions) -> float:
+    """The planner's margin round every link: the real arm's Cartesian tracking bound; the
+    twin's arm follows its plan."""
+    from cell.planner.robot import LINK_PAD
+    return LINK_PAD if o.arm == "xarm" else 0.0
 
 
 def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
@@ -226,7 +233,7 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
             from cell.runtime.scanner import Scanner
             scanner = Scanner(None, mount)
         if "planner" in o.serve_local:
-            services.append(PlannerService(bus, low_level=o.low_level, seed=o.seed))
+            services.append(PlannerService(bus, low_level=o.low_level, seed=o.seed, link_pad=_link_pad(o)))
         if "designer" in o.serve_local:
             services.append(_designer_node(bus, o))
         if o.video and "twin" in o.serve_local:

@@ -34,6 +34,12 @@ from cell.core.messages import (
 from cell.core.scene import Scene
 
 MAX_STEPS = 30
+# A scanned bridge whose deck has a hole this close to a success-test ray is standing as
+# measured, but a block a few millimetres from its estimate (the scans' p95 on deck blocks is
+# about 2-3 mm) would put the ray into the hole: a spare block is laid over such a hole before
+# the bridge is called verified, at most COVER_TRIES times.
+COVER_MARGIN = 0.0025
+COVER_TRIES = 3
 
 
 class Stage(str, enum.Enum):
@@ -78,6 +84,7 @@ class Report:
     nothing_left: bool = False                     # ended on the designer's no-op, the bridge not standing
     answers: list = field(default_factory=list)    # --step: (step, block id, answer) per planned move
     stopped: bool = False                          # --step: the operator stopped the build
+    covers: int = 0                                # spare blocks laid over holes near a ray
 
 
 def _error_summary(report: dict | None) -> dict | None:
@@ -92,13 +99,23 @@ def _error_summary(report: dict | None) -> dict | None:
 
 def verify(scene: Scene) -> Verdict:
     """The skyline verdict of a scene as it is (docs/reference.md §1.5)."""
+    return _judge(scene)[0]
+
+
+def holes_near_rays(scene: Scene, margin: float = COVER_MARGIN) -> list:
+    """[(low, high) y] of the deck's holes within `margin` of a ray that still hits."""
+    return _judge(scene, margin)[1]
+
+
+def _judge(scene: Scene, margin: float | None = None):
     from cell.sim_twin.world import FAST, World
     w = World(scene, FAST, full=False)
     try:
         heights, counts = w.skyline()
+        holes = w.holes_near_rays(margin) if margin else []
     finally:
         w.close()
-    return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights])
+    return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights]), holes
 
 
 class Controller:
@@ -236,6 +253,19 @@ class Controller:
         raise Fault(f"execute: not done {budget:.0f} s after the arm started ({traj.t[-1] if traj.t else 0:.1f} s "
                     f"of trajectory at {speed} speed, x{EXECUTE_FACTOR:g} + {EXECUTE_MARGIN:.0f} s)")
 
+    @staticmethod
+    def _partial(scene: Scene) -> bool:
+        return len(scene.meta.get("scan", {}).get("views", ())) < 4
+
+    def _scan_whole(self, step: int, scene: Scene, refused, rep) -> tuple:
+        """The whole table seen again (the prior for hidden markers) -> (scene, its verdict)."""
+        scene = self.scanner.scan(step, prior=scene, full=True)
+        scene.meta.update(step=step, refused=list(refused))
+        self.bus.publish(SCENE, SceneMsg.of(scene, stage="scan", source="perception"))
+        rep.scans.append(dict(step=step, **scene.meta.get("scan", {}),
+                              error=_error_summary(scene.meta.get("perception_vs_truth"))))
+        return scene, verify(scene)
+
     def run(self) -> Report:
         """scan -> design -> plan -> execute -> verify, step after step, to a verdict or a fault.
 
@@ -276,14 +306,13 @@ class Controller:
                 self.bus.publish(SCENE, SceneMsg.of(scene, stage="scan", source=scan.source))
                 rep.stages.append((Stage.SCAN.value, step, time.monotonic() - ts))
                 verdict = verify(scene)
-                if verdict.success and self.scanner is not None and len(scene.meta.get("scan", {}).get("views", ())) < 4:
+                holes = []
+                if verdict.success and self.scanner is not None and rep.covers < COVER_TRIES:
+                    holes = holes_near_rays(scene)
+                if verdict.success and not holes and self._partial(scene):
                     # standing in a partial scan: judged on the whole table, seen again
-                    scene = self.scanner.scan(step, prior=scene, full=True)
-                    scene.meta.update(step=step, refused=list(refused))
-                    self.bus.publish(SCENE, SceneMsg.of(scene, stage="scan", source="perception"))
-                    rep.scans.append(dict(step=step, **scene.meta.get("scan", {}),
-                                          error=_error_summary(scene.meta.get("perception_vs_truth"))))
-                    verdict = verify(scene)
+                    scene, verdict = self._scan_whole(step, scene, refused, rep)
+                    holes = holes_near_rays(scene) if verdict.success and rep.covers < COVER_TRIES else []
                 verdict.step = step
                 self.bus.publish(VERDICT, verdict)
                 rep.final_scene, rep.final_verdict = scene, verdict
@@ -294,7 +323,13 @@ class Controller:
                     tv.step, tv.judged_on = step, "truth"
                     self.bus.publish(VERDICT, tv)
                     rep.truth_verified = tv.success
-                if verdict.success:
+                if holes:         # a cover first; the whole table is scanned for the verdict after it
+                    scene.meta["cover"] = [list(h) for h in holes]
+                    self.bus.publish("log", LogMsg(level="info", source="controller", text=(
+                        "standing as scanned, but the deck's hole at y " + ", ".join(
+                            f"{(a + b) / 2:.3f}" for a, b in holes) + f" m lies within "
+                        f"{COVER_MARGIN * 1000:.1f} mm of a ray of the success test: laying a cover")))
+                if verdict.success and not scene.meta.get("cover"):
                     rep.verified = True
                     self._enter(Stage.DONE, step, t0, "bridge verified")
                     break
@@ -307,6 +342,18 @@ class Controller:
                                                                              source=scan.source))
                 rep.stages.append((Stage.DESIGN.value, step, time.monotonic() - ts))
                 self.bus.publish(INSTRUCTION, ins)
+                if ins.done and scene.meta.get("cover"):
+                    # nothing to cover it with: the verdict as it stands, on the whole table
+                    if self._partial(scene):
+                        scene, verdict = self._scan_whole(step, scene, refused, rep)
+                        verdict.step = step
+                        self.bus.publish(VERDICT, verdict)
+                        rep.final_scene, rep.final_verdict = scene, verdict
+                    rep.verified = verdict.success
+                    self._enter(Stage.DONE if verdict.success else Stage.FAILED, step, t0,
+                                "bridge verified (a hole near a ray left uncovered: no spare block can be laid "
+                                "over it)" if verdict.success else "no bridge in the whole scan, nothing left to place")
+                    break
                 if ins.done:
                     # the designer's no-op on a bridge that does not stand: nothing moves, so the
                     # scene it would be asked about next is this one, and so would its answer
@@ -346,6 +393,7 @@ class Controller:
                                                    source="controller"))
                     continue
                 rep.moves += 1
+                rep.covers += bool(scene.meta.get("cover"))
                 refused = []
                 if self.scanner is not None:       # the next scan looks where this one moved
                     expected, focus_y = self.scanner.expect(scene, ins), ins.y

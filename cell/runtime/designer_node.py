@@ -36,6 +36,12 @@ class DesignerService:
             from cell.perception import check_confidence
             check_confidence(scene)
         step = int(scene.meta.get("step", 0))
+        refused_ids = set(scene.meta.get("refused", ()))
+        if scene.meta.get("cover"):       # a standing bridge with a hole near a ray: a spare over it
+            from cell.designer.scripted import cover_for
+            refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
+            return instruction_of(cover_for(scene, scene.meta["cover"][0], refused), scene, step, "cover",
+                                  final=True)
         if self.scripted:
             from cell.designer.scripted import ClosedLoop
             if step == 0 or self._loop is None:
@@ -48,7 +54,6 @@ class DesignerService:
             # scene will not change by itself, so asking again until the step limit is idle time.
             return instruction_of(p, scene, step, "scripted", final=p is None)
         # the controller lists the blocks whose moves were refused since the scene last changed
-        refused_ids = set(scene.meta.get("refused", ()))
         refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
         # a continued build: the blocks already in place stay where they are
         placed_ids = set(scene.meta.get("placed", ()))

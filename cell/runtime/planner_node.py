@@ -14,13 +14,16 @@ class PlannerService:
     """Serves rpc/plan: the motion generator on its own planning world, synced from the
     latest scene on the bus; `low_level='teleport'` plans nothing (the twin teleports)."""
 
-    def __init__(self, bus, low_level: str = "motion", seed: int = 0, mount=None):
+    def __init__(self, bus, low_level: str = "motion", seed: int = 0, mount=None, link_pad: float | None = None):
+        from cell.planner.robot import LINK_PAD
         from cell.planner.service import MotionPlanner
         self.bus = bus
+        # a served planner may plan for a real arm: padded unless told it plans for the twin
+        self.link_pad = LINK_PAD if link_pad is None else link_pad
         self.low_level = low_level
         self.scene: Scene | None = None
         self._lock = threading.Lock()
-        self.planner = MotionPlanner(seed=seed) if low_level == "motion" else None
+        self.planner = MotionPlanner(seed=seed, link_pad=self.link_pad) if low_level == "motion" else None
         self._views = None                  # its own planning world for the camera's moves
         self.seed = seed
         self.mount = mount                  # T_flange_cam (None: the config's)
@@ -51,7 +54,7 @@ class PlannerService:
         from cell.planner.service import MotionPlanner, plan_to_msg
         from cell.planner.viewpoints import plan_view
         if self._views is None:
-            self._views = self.planner or MotionPlanner(seed=self.seed)
+            self._views = self.planner or MotionPlanner(seed=self.seed, link_pad=self.link_pad)
             if self.mount is None:
                 from cell.core.config import load_config
                 from cell.core.xarm7 import mount_matrix

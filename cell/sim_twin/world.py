@@ -95,13 +95,43 @@ class Camera:
 
 PUSH_DT = 1 / 240                                     # the reference's release push lasts one such step
 
+UNPADDED = ("left_finger", "right_finger")     # they close on the block they grasp
+
+
+def padded_urdf(pad: float) -> str:
+    """The xArm7's URDF with every collision shape but the fingers' grown by `pad` m on each
+    side (a planning world's safety margin; the physics twin keeps the true shapes), written
+    once per pad to the temporary folder -> its path."""
+    import tempfile
+    import xml.etree.ElementTree as ET
+    path = os.path.join(tempfile.gettempdir(), f"cell-xarm7-pad{pad * 1000:.2f}mm-{os.getuid()}.urdf")
+    if os.path.exists(path) and os.path.getmtime(path) >= os.path.getmtime(XARM7_URDF):
+        return path
+    tree = ET.parse(XARM7_URDF)
+    for link in tree.getroot().iter("link"):
+        if link.get("name") in UNPADDED:
+            continue
+        for geom in link.iterfind("collision/geometry/*"):
+            if "radius" in geom.attrib:
+                geom.set("radius", f"{float(geom.get('radius')) + pad:.6f}")
+            if geom.tag == "cylinder":        # a capsule's caps grow with its radius
+                geom.set("length", f"{float(geom.get('length')) + 2 * pad:.6f}")
+            if geom.tag == "box":
+                geom.set("size", " ".join(f"{float(v) + 2 * pad:.6f}" for v in geom.get("size").split()))
+    tmp = f"{path}.{os.getpid()}.tmp"
+    tree.write(tmp)
+    os.replace(tmp, path)                     # whole or not at all: other processes read it
+    return path
+
+
 class World:
     """A PyBullet client holding cliffs, blocks and (full worlds) table and xArm7."""
 
     def __init__(self, scene: Scene | None = None, profile: Profile = FAST, full: bool = False,
-                 gui: bool = False, seed: int = 0):
+                 gui: bool = False, seed: int = 0, link_pad: float = 0.0):
         self.profile = profile
         self.full = full
+        self.link_pad = link_pad           # planning worlds: the arm's collision shapes grown by this
         self.rng = np.random.default_rng(seed)
         self.cid = p.connect(p.GUI if gui else p.DIRECT)
         self.p = _Client(self.cid)
@@ -131,7 +161,8 @@ class World:
                        for y in (0.2, 1.0)]
         self.robot = None
         if full and os.path.exists(XARM7_URDF):
-            self.robot = self.p.loadURDF(XARM7_URDF, ROBOT_BASE, useFixedBase=True,
+            urdf = padded_urdf(self.link_pad) if self.link_pad else XARM7_URDF
+            self.robot = self.p.loadURDF(urdf, ROBOT_BASE, useFixedBase=True,
                                          flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT)
             self.arm_joints = [j for j in range(self.p.getNumJoints(self.robot))
                                if self.p.getJointInfo(self.robot, j)[1].decode().startswith("joint")][:7]
@@ -353,10 +384,10 @@ class World:
     def ray_ys(self) -> np.ndarray:
         return skyline_ray_ys(*self.faces())
 
-    def skyline(self):
-        """(heights, counts): ray hit heights across the valley and whether each ray hit a
-        block above 0.24 m."""
-        ys = self.ray_ys()
+    def skyline(self, ys=None):
+        """(heights, counts): ray hit heights across the valley (or at `ys`) and whether each
+        ray hit a block above 0.24 m."""
+        ys = self.ray_ys() if ys is None else ys
         hits = self.p.rayTestBatch([(CLIFF_X, y, 1.0) for y in ys], [(CLIFF_X, y, 0.0) for y in ys])
         block_set = set(self.blocks)
         heights = np.zeros(len(ys))
@@ -369,6 +400,29 @@ class World:
 
     def success(self) -> bool:
         return bool(self.skyline()[1].all())
+
+    def holes_near_rays(self, margin: float, step: float = 0.0005) -> list:
+        """[(low, high) y] of each hole in the deck that comes within `margin` of a ray of the
+        success test while the ray itself still hits: what an estimate a few millimetres off
+        would read as a missing deck."""
+        out = []
+        for y in self.ray_ys():
+            ys = y + np.arange(-margin - 0.01, margin + 0.01 + step / 2, step)
+            hit = self.skyline(ys)[1]
+            mid = len(ys) // 2
+            if not hit[mid]:
+                continue                                 # the ray itself fails: no verdict to doubt
+            near = np.abs(ys - y) <= margin + 1e-9
+            for k in np.flatnonzero(near & ~hit):
+                a = b = k                                # the run of misses around this one
+                while a > 0 and not hit[a - 1]:
+                    a -= 1
+                while b < len(ys) - 1 and not hit[b + 1]:
+                    b += 1
+                hole = (round(float(ys[a]), 4), round(float(ys[b]), 4))
+                if hole not in out:
+                    out.append(hole)
+        return out
 
     # -- robot ---------------------------------------------------------------------------------
     def set_arm(self, q):
