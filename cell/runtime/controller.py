@@ -309,7 +309,7 @@ class Controller:
                 holes = []
                 if verdict.success and self.scanner is not None and rep.covers < COVER_TRIES:
                     holes = holes_near_rays(scene)
-                if verdict.success and not holes and self._partial(scene):
+                if verdict.success and not holes and self.scanner is not None and self._partial(scene):
                     # standing in a partial scan: judged on the whole table, seen again
                     scene, verdict = self._scan_whole(step, scene, refused, rep)
                     holes = holes_near_rays(scene) if verdict.success and rep.covers < COVER_TRIES else []
