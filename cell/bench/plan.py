@@ -48,6 +48,9 @@ def add_args(p):
     p.add_argument("--policy", default=None, help="designer for --source policy (default: the shipped one)")
     p.add_argument("--repair", action="store_true", help="our planner repairs targets that overlap a neighbour "
                    "(as the cell's planner does; the twin error is then measured from the repaired target)")
+    p.add_argument("--link-pad", type=float, default=0.0, metavar="M",
+                   help="grow every link but the fingers by M metres (a real arm's plans: "
+                        "cell.planner.robot.LINK_PAD; default 0, the twin's)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -207,7 +210,9 @@ def run(args) -> int:
         cases = policy_instructions(folder, args.instructions, args.seed)
     else:
         cases = make_instructions(args.instructions, args.seed)
-    robot = Robot(seed=args.seed)
+    if not 0 <= args.link_pad <= 0.05:
+        raise UsageError(f"--link-pad: metres in [0, 0.05], got {args.link_pad}")
+    robot = Robot(seed=args.seed, link_pad=args.link_pad)
     try:
         offsets = tuple(float(x) for x in str(args.grasp_offsets).split(","))
     except ValueError:
@@ -276,6 +281,7 @@ def run(args) -> int:
     report["ours_settings"] = (f"straight, then RRT-Connect {args.time_limit} s x {ours.settings.attempts}, 0.02 rad, "
                                f"grasp offsets {list(offsets)}" + (", target repair" if args.repair else ""))
     report["ref_settings"] = "straight, then RRT-Connect 20 iterations x 3, 0.05 rad, no time limit"
+    report["link_pad_m"] = args.link_pad
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     robot.world.close()
     if not args.json:

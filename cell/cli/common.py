@@ -52,6 +52,9 @@ def scene_from_args(args) -> Scene:
             return make_scene(parse_lengths(args.blocks), args.gap).validate()
         if args.gap is not None:
             raise UsageError("--gap needs --blocks")
+        cell = _config_tasks(args)
+        if cell is not None:          # the cell's own [tasks] replace --n and the gap range
+            return task_from_seed(args.seed, cell).validate()
         if not (0 < args.gap_min <= args.gap_max < math.inf):
             raise UsageError(f"--gap-min/--gap-max: need 0 < min <= max, got {args.gap_min}, {args.gap_max}")
         if not 1 <= args.n <= MAX_BLOCKS:
@@ -62,6 +65,16 @@ def scene_from_args(args) -> Scene:
         raise UsageError(str(e)) from None
     except UnicodeDecodeError:
         raise UsageError(f"--scene {args.scene}: not a text file (a scene is JSON)") from None
+
+
+def _config_tasks(args):
+    """--config's [tasks] table as a TaskConfig, or None (no --config, or a config without one:
+    `cell build --config` also carries the arm, camera and bus)."""
+    if not getattr(args, "config", None):
+        return None
+    from cell.core.config import load_config
+    from cell.core.tasks import task_config_of
+    return task_config_of(load_config(args.config).tasks)
 
 
 def add_bus_args(p):

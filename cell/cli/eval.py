@@ -16,7 +16,13 @@ from cell.core.tasks import HEADLINE
 
 
 def add_args(p):
+    p.add_argument("--designer", choices=["policy", "scripted", "search"], default="policy",
+                   help="policy: the learned designer (with --search K, its search); scripted: the "
+                        "scripted designer (no --policy); search: what `cell build` designs with by "
+                        "default (the policy's search, K 16 unless --search, with the scripted plan)")
     p.add_argument("--policy", default=str(DEFAULT_TELEPORT_POLICY), help="policy folder")
+    p.add_argument("--config", metavar="CELL.toml",
+                   help="draw the tasks from this cell config's [tasks] table (instead of --blocks and the gap range)")
     p.add_argument("--episodes", type=int, default=128)
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (streams disjoint from training)")
     p.add_argument("--blocks", default="7", help="N, or several: 3,5,7 (episodes split evenly)")
@@ -74,7 +80,10 @@ def run(args) -> int:
     from cell.cli.common import check_inputs
     check_inputs(args, outputs=("png",))
     repair = _repair(args)
-    model, card = load_policy(args.policy)
+    cell_tasks = _cell_tasks(args)
+    if cell_tasks is not None:
+        ns = [cell_tasks.n_choices[0]]
+    model, card = load_policy(args.policy) if args.designer != "scripted" else (None, {"name": "scripted"})
     recorded = ()
     if args.tasks_from:
         from cell.trainer.recorded import as_task, load_recordings
@@ -82,7 +91,8 @@ def run(args) -> int:
         ns = [0]
     results, finals, refusals, endings = [], [], Counter(), Counter()
     feasible = None
-    if args.search > 1 and args.low_level == "motion":    # the search keeps only placements that plan
+    if (args.search > 1 or args.designer != "policy") and args.low_level == "motion":
+        # the search (and the scripted designer) keeps only placements that plan
         from cell.planner.service import PlanCheck
         feasible = PlanCheck(seed=args.seed, repair=repair)
     # motion: every instruction must plan as an xArm7 pick-and-place, 10 N release force (docs/reference.md §8; the push itself §7)
@@ -94,10 +104,15 @@ def run(args) -> int:
     with bar, VecEnv(min(args.envs, args.episodes), os.cpu_count(), seed=args.seed, low_level=args.low_level,
                      release_sigma=sigma, repair=repair) as venv:
         for k, n in enumerate(ns):
-            cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else
+            cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else cell_tasks or
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
             share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
-            if args.search > 1:   # counts a bridge at the first step it stands, as a build does
+            if args.designer != "policy":
+                from cell.trainer.evaluate import evaluate_designer
+                with _baseline(args, model, feasible, sigma, repair) as d:
+                    r = evaluate_designer(d, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
+                                          progress=bar)
+            elif args.search > 1:   # counts a bridge at the first step it stands, as a build does
                 from cell.trainer.evaluate import evaluate_search
                 r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
                                     budget_s=args.budget, keep_final=bool(args.png), feasible=feasible,
@@ -111,11 +126,13 @@ def run(args) -> int:
             finals += r.get("final_states", [])
     out = summarise(results)
     out["outcomes"] = [list(r) for r in results]   # (N, built, gap) per episode: cell/bench/paired.py
-    if args.search == 1:     # the low level's refusals by phase and reason (every repeat counted)
+    if args.search == 1 and args.designer == "policy":     # the low level's refusals by phase and reason (every repeat counted)
         out["refusals"] = dict(refusals.most_common())
         out["on_refusal"] = args.on_refusal
         out["endings"] = dict(endings)
-    out.update(policy=str(args.policy), low_level=args.low_level, search=args.search, gap=[args.gap_min, args.gap_max],
+    gap = list(cell_tasks.gap_range) if cell_tasks is not None else [args.gap_min, args.gap_max]
+    out.update(designer=args.designer, policy=str(args.policy) if args.designer != "scripted" else None,
+               low_level=args.low_level, search=_k(args), gap=gap, config=args.config,
                seed=args.seed, blocks=ns, repair=bool(repair),
                repair_m=list(repair_radius(repair) or ()), actions="sampled" if args.sample else "argmax",
                release_push=dict(sigma_n=sigma, held_s=PUSH_DT))   # the impulse of docs/reference.md §7
@@ -143,6 +160,38 @@ def run(args) -> int:
     else:
         print(json.dumps(out))
     return 0
+
+
+def _k(args) -> int:
+    from cell.runtime.build import DEFAULT_SEARCH_K
+    return DEFAULT_SEARCH_K if args.designer == "search" and args.search == 1 else args.search
+
+
+def _cell_tasks(args):
+    """--config's [tasks] table as a TaskConfig (None without --config); a config without one is refused."""
+    if not args.config:
+        return None
+    from cell.core.config import load_config
+    from cell.core.tasks import task_config_of
+    cfg = task_config_of(load_config(args.config).tasks)
+    if cfg is None:
+        raise UsageError(f"--config {args.config}: no [tasks] table to draw tasks from")
+    if args.tasks_from:
+        raise UsageError("--config and --tasks-from: choose one source of tasks")
+    return cfg
+
+
+def _baseline(args, model, feasible, sigma, repair):
+    """The scripted designer, or the build's default search, simulating under --low-level (the
+    motion low level: teleported placements that the planner has checked, as a build designs)."""
+    from cell.trainer import baselines
+    env_kw = None if args.low_level == "motion" else dict(low_level=args.low_level, release_sigma=sigma,
+                                                          repair=repair)
+    if args.designer == "scripted":
+        return baselines.Scripted(feasible=feasible, env_kw=env_kw)
+    from cell.designer.search import Search
+    return Search(model, k=_k(args), budget_s=args.budget, seed=args.seed, feasible=feasible, env_kw=env_kw,
+                  scripted="first" if args.low_level == "motion" else True)
 
 
 def _repair(args):

@@ -10,6 +10,7 @@ from cell.sim_twin.world import REFERENCE, Camera, World
 
 def add_args(p):
     add_task_args(p)
+    p.add_argument("--config", metavar="CELL.toml", help="draw the task from this cell config's [tasks] table")
     p.add_argument("--png", default=None, help="where to write the render (default out/task-SEED.png)")
     p.add_argument("--gui", action="store_true", help="open a PyBullet window")
     p.add_argument("--json", action="store_true", help="print the scene as JSON")

@@ -39,6 +39,9 @@ def add_args(p):
                         "range, whatever N; the demonstrations' too (default: by N, the paper's; the in-run "
                         "evaluation stays the headline; on --resume, overrides the run's)")
     p.add_argument("--gap-max", type=float, default=None, metavar="M")
+    p.add_argument("--config", metavar="CELL.toml",
+                   help="train on this cell config's [tasks] table: its blocks and gap range replace "
+                        "--blocks-choices and --gap-min/--gap-max, and the in-run evaluation uses them")
     p.add_argument("--max-minutes", type=float, default=0, help="stop after this wall time (0: no limit)")
     p.add_argument("--quiet", action="store_true")
 
@@ -61,8 +64,29 @@ def _config_from_args(args):
         raise UsageError(f"--pmr-recompute-every: env steps, 0 or more, got {args.pmr_recompute_every}")
     _check_demos(args)
     sigma = args.release_force if args.release_force is not None else (10.0 if args.low_level != "teleport" else 0.0)
+    cell = _cell_tasks(args)
+    if cell is not None:
+        return from_flags(TrainConfig, args, release_sigma=sigma, policy=pcfg.to_dict(),
+                          n_choices=(len(cell.lengths),), gap_range=tuple(cell.gap_range),
+                          task_lengths=tuple(list(v) if isinstance(v, tuple) else v for v in cell.lengths),
+                          cell_config=str(args.config))
     return from_flags(TrainConfig, args, release_sigma=sigma, policy=pcfg.to_dict(),
                       gap_range=(args.gap_min, args.gap_max) if args.gap_min is not None else None)
+
+
+def _cell_tasks(args):
+    """--config's [tasks] as a TaskConfig, None without --config; refused with one line when the
+    table is missing, or with --gap-min/--gap-max (the table has its own range)."""
+    if not getattr(args, "config", None):
+        return None
+    from cell.core.config import load_config
+    from cell.core.tasks import task_config_of
+    cfg = task_config_of(load_config(args.config).tasks)
+    if cfg is None:
+        raise UsageError(f"--config {args.config}: no [tasks] table to train on")
+    if args.gap_min is not None:
+        raise UsageError("--config and --gap-min/--gap-max: the config's [tasks] gap is the range")
+    return cfg
 
 
 def _check_demos(args):

@@ -122,12 +122,31 @@ class FenceConfig:
 
 
 @dataclass
+class TasksConfig:
+    """The tasks this cell is given (empty: the paper's headline, 7 blocks over 0.55-0.75 m).
+    `lengths`: one entry per block, a length in metres or a [low, high] range drawn uniformly;
+    `gap`: [low, high] metres between the cliff faces; `shift`: the valley centre 0.6 +- shift."""
+    lengths: list = field(default_factory=list)
+    gap: list = field(default_factory=list)
+    shift: float = 0.1
+
+    @property
+    def given(self) -> bool:
+        return bool(self.lengths)
+
+
+TASK_LENGTH_RANGE = (0.04, 0.40)     # m: what the gripper holds and the slots take
+TASK_GAP_RANGE = (0.05, 0.95)        # m: cliff faces apart on the table
+
+
+@dataclass
 class CellConfig:
     cell_id: str = "cell0"
     bus: BusConfig = field(default_factory=BusConfig)
     arm: ArmConfig = field(default_factory=ArmConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     fence: FenceConfig = field(default_factory=FenceConfig)
+    tasks: TasksConfig = field(default_factory=TasksConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -256,6 +275,31 @@ def _check(c: CellConfig):
         setattr(c.fence, name, [float(x) for x in v])
     if not all(lo < hi for lo, hi in zip(c.fence.min, c.fence.max)):
         raise _Bad(f"fence: min {c.fence.min} must be below max {c.fence.max} on every axis")
+    _check_tasks(c.tasks)
+
+
+def _check_tasks(t: TasksConfig):
+    from cell.core.scene import MAX_BLOCKS
+    if not t.lengths and not t.gap:
+        return
+    if not t.lengths or not t.gap:
+        raise _Bad("tasks: set lengths and gap together")
+    if len(t.lengths) > MAX_BLOCKS:
+        raise _Bad(f"tasks.lengths: {len(t.lengths)} blocks, the policy has {MAX_BLOCKS} slots")
+    lo, hi = TASK_LENGTH_RANGE
+    out = []
+    for i, v in enumerate(t.lengths):
+        r = v if isinstance(v, list) else [v]
+        if len(r) not in (1, 2) or not all(_finite(x) and lo <= x <= hi for x in r) or (len(r) == 2 and r[0] >= r[1]):
+            raise _Bad(f"tasks.lengths[{i}]: a length or a [low, high] range within {lo}..{hi} m, got {v!r}")
+        out.append(float(r[0]) if len(r) == 1 else [float(r[0]), float(r[1])])
+    t.lengths = out
+    glo, ghi = TASK_GAP_RANGE
+    if len(t.gap) != 2 or not all(_finite(x) and glo <= x <= ghi for x in t.gap) or t.gap[0] > t.gap[1]:
+        raise _Bad(f"tasks.gap: [low, high] within {glo}..{ghi} m, low <= high, got {t.gap!r}")
+    t.gap = [float(x) for x in t.gap]
+    if not (_finite(t.shift) and 0 <= t.shift <= 0.2):
+        raise _Bad(f"tasks.shift: metres in [0, 0.2], got {t.shift}")
 
 
 def require_secure(config: CellConfig | BusConfig, real_arm: bool) -> None:

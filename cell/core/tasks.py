@@ -46,6 +46,20 @@ class TaskConfig:
     shift: float = 0.1                    # valley centre drawn from 0.6 +- shift
     scenes: tuple = ()                    # recorded tasks (Scenes) to mix in ...
     mix: float = 0.0                      # ... with this probability per fresh reset
+    lengths: tuple = ()                   # a cell's own blocks: per block a length or (low, high);
+                                          # set, it replaces n_choices and the paper's length draw
+
+
+def task_config_of(tasks, n: int | None = None) -> TaskConfig | None:
+    """The TaskConfig of a cell config's [tasks] table (`CellConfig.tasks`), None when unset."""
+    if tasks is None or not tasks.given:
+        return None
+    spec = tuple(tuple(v) if isinstance(v, (list, tuple)) else float(v) for v in tasks.lengths)
+    return TaskConfig(n_choices=(len(spec),), gap_range=tuple(tasks.gap), shift=tasks.shift, lengths=spec)
+
+
+def _spec_lengths(rng: np.random.Generator, spec) -> list:
+    return [float(rng.uniform(*v)) if isinstance(v, tuple) else float(v) for v in spec]
 
 
 def sample_lengths(rng: np.random.Generator, n: int, discrete: bool = False) -> list:
@@ -89,6 +103,14 @@ def sample_task(rng: np.random.Generator, cfg: TaskConfig | None = None, n: int 
     cfg = cfg or TaskConfig()
     if cfg.scenes and cfg.mix > 0 and rng.random() < cfg.mix:
         return cfg.scenes[int(rng.integers(len(cfg.scenes)))].copy()
+    if cfg.lengths:                 # a cell's own blocks: redrawn until they can span the gap at all
+        n, gap = len(cfg.lengths), float(rng.uniform(*cfg.gap_range))
+        lengths = _spec_lengths(rng, cfg.lengths)
+        for _ in range(cfg.max_tries if cfg.reject else 0):
+            if cannot_span(lengths, gap) is None:
+                break
+            lengths = _spec_lengths(rng, cfg.lengths)
+        return _scene(rng, cfg, lengths, gap, n)
     n = int(rng.choice(cfg.n_choices)) if n is None else n
     gap = sample_gap(rng, n, cfg)
     lengths = sample_lengths(rng, n, cfg.discrete)
@@ -97,6 +119,10 @@ def sample_task(rng: np.random.Generator, cfg: TaskConfig | None = None, n: int 
             if spannable(lengths, gap):
                 break
             lengths = sample_lengths(rng, n, cfg.discrete)
+    return _scene(rng, cfg, lengths, gap, n)
+
+
+def _scene(rng, cfg: TaskConfig, lengths, gap, n) -> Scene:
     valley = 0.6 + float(rng.uniform(-cfg.shift, cfg.shift))
     scene = make_scene(lengths, gap, valley)
     scene.meta = {"n": n, "gap": gap}

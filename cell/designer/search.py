@@ -153,8 +153,8 @@ def _step_placement(env: DesignEnv, pl: Placement | None) -> Outcome:
 class LocalSim:
     """Simulates in this process, one job after the other."""
 
-    def __init__(self):
-        self.env = DesignEnv(profile=FAST, seed=0)
+    def __init__(self, env_kw: dict | None = None):
+        self.env = DesignEnv(profile=FAST, seed=0, **(env_kw or {}))
         self.n_workers = 1
 
     def run(self, jobs, deadline=None, min_jobs: int = 1):
@@ -173,8 +173,8 @@ class LocalSim:
             self.env = None
 
 
-def _sim_worker(conn):
-    env = DesignEnv(profile=FAST, seed=0)
+def _sim_worker(conn, env_kw=None):
+    env = DesignEnv(profile=FAST, seed=0, **(env_kw or {}))
     while True:
         msg = conn.recv()
         if msg is None:
@@ -190,12 +190,12 @@ def _sim_worker(conn):
 class SimPool:
     """Worker processes (forkserver), each holding a FAST twin; jobs go to whichever is free."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, env_kw: dict | None = None):
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         self.conns, self.procs = [], []
         for _ in range(n):
             a, b = ctx.Pipe()
-            proc = ctx.Process(target=_sim_worker, args=(b,), daemon=True)
+            proc = ctx.Process(target=_sim_worker, args=(b, env_kw), daemon=True)
             proc.start()
             self.conns.append(a)
             self.procs.append(proc)
@@ -276,7 +276,8 @@ class Search:
     def __init__(self, model, k: int = 16, beam: int = 1, budget_s: float | None = 30.0,
                  workers: int | None = None, seed: int = 0, feasible=None, proposer: str = "policy",
                  temperature: float = 1.0, horizon: int = HORIZON, anchor: bool | None = None,
-                 max_draws: int = 8, scripted: bool = False, joint_gap: float | None = None):
+                 max_draws: int = 8, scripted: bool = False, joint_gap: float | None = None,
+                 env_kw: dict | None = None):
         if k < 1 or beam < 1:
             raise ValueError(f"k and beam must be >= 1, got k={k}, beam={beam}")
         if proposer not in ("policy", "random"):
@@ -301,7 +302,9 @@ class Search:
         self._loop = None                # the scripted closed loop of this bridge (layout from step 0)
         self.max_blocks = model.cfg.max_blocks if model is not None else MAX_BLOCKS
         workers = (os.cpu_count() or 1) if workers is None else int(workers)
-        self.sim = SimPool(workers) if workers >= 2 else LocalSim()
+        # env_kw: the simulations' low level (default teleport with continuous placements, what
+        # a build's search simulates; cell eval reads a designer under the training's low level)
+        self.sim = SimPool(workers, env_kw) if workers >= 2 else LocalSim(env_kw)
         self.history: list = []          # (state digest, instruction) of every simulation of the last design
         self._simulated: set = set()
         self._cache: dict = {}           # (digest, instr) -> Outcome, within one design

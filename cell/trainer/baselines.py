@@ -72,10 +72,10 @@ class Scripted:
     """(b) the scripted geometric designer. `quantize=True` snaps every placement to the
     policy's action bins (what the learned designer could express)."""
 
-    def __init__(self, quantize: bool = False, feasible=None):
+    def __init__(self, quantize: bool = False, feasible=None, env_kw: dict | None = None):
         self.quantize = quantize
         self.feasible = feasible
-        self._seq = _Sequence(feasible=feasible)
+        self._seq = _Sequence(LocalSim(env_kw), feasible=feasible)
 
     def plan(self, state) -> list:
         scene, _ = scene_from_state(as_state(state))

@@ -140,16 +140,24 @@ def evaluate_search(model, cfg, episodes: int, seed: int = 0, k: int = 16, beam:
     """Success of the search over `episodes` evaluation tasks (a bridge standing after some
     step <= horizon), in the format of evaluate.summarise plus design times."""
     from cell.designer.search import Search
-    results, times, finals = [], [], []
     with Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed, feasible=feasible) as srch:
-        for i in range(episodes):
-            r = srch.design(eval_task_state(i, seed, cfg))
-            results.append((int(r.final_state[0]), bool(r.success), gap_of_state(r.final_state)))
-            times.append(r.design_s)
-            finals.append(r.final_state)
-            if progress is not None:
-                progress.update()
+        out = evaluate_designer(srch, cfg, episodes, seed, keep_final, progress)
+    out.update(search=dict(k=k, beam=beam, budget_s=budget_s))
+    return out
+
+
+def evaluate_designer(designer, cfg, episodes: int, seed: int = 0, keep_final: bool = False, progress=None) -> dict:
+    """Any designer with `design(state) -> DesignResult` (the search, the scripted designer)
+    over `episodes` evaluation tasks: summarise's format plus design times."""
+    results, times, finals = [], [], []
+    for i in range(episodes):
+        r = designer.design(eval_task_state(i, seed, cfg))
+        results.append((int(r.final_state[0]), bool(r.success), gap_of_state(r.final_state)))
+        times.append(r.design_s)
+        finals.append(r.final_state)
+        if progress is not None:
+            progress.update()
     out = summarise(results, finals if keep_final else None)
-    out.update(outcomes=results, search=dict(k=k, beam=beam, budget_s=budget_s),
-               design_s_median=float(np.median(times)), design_s_p95=float(np.percentile(times, 95)))
+    out.update(outcomes=results, design_s_median=float(np.median(times)),
+               design_s_p95=float(np.percentile(times, 95)))
     return out

@@ -98,6 +98,10 @@ class TrainConfig:
                                                          help="train only on the hard gap range of each N"))
     gap_range: tuple | None = None       # every training task's gap from this range (m), whatever N;
                                          # None: by N (the paper's); in-run evaluation stays the headline
+    # a cell's own blocks (`--config`'s [tasks]): per block a length or [low, high]; set, every
+    # task (and the in-run evaluation) is drawn from them over gap_range, and n_choices is theirs
+    task_lengths: tuple = ()
+    cell_config: str = ""                # the config file they came from (the card names it)
     profile: str = "fast"
     low_level: str = field(default="teleport", metadata=flag(   # mixed: motion with p = success rate
         "--low-level", choices=["teleport", "motion", "mixed", "clearance"],
@@ -226,7 +230,8 @@ class Trainer:
         scenes = tuple(self.recorded_tasks) if self.recorded else ()
         gaps = tuple(self.cfg.gap_range) if self.cfg.gap_range else None
         return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio),
-                          gap_range=gaps, scenes=scenes, mix=self.cfg.mix if scenes else 0.0)
+                          gap_range=gaps, scenes=scenes, mix=self.cfg.mix if scenes else 0.0,
+                          lengths=_spec(self.cfg.task_lengths))
 
     def _load_recordings(self, folder):
         """Recorded initial scenes become tasks; scenes right before a failure seed the PMR
@@ -489,6 +494,9 @@ class Trainer:
         out = {}
         for n in self.cfg.n_choices:
             cfg = TaskConfig(n_choices=(n,), gap_range=hard_range(n))
+            if self.cfg.task_lengths:            # a cell's own tasks: evaluated on them
+                cfg = TaskConfig(n_choices=(n,), gap_range=tuple(self.cfg.gap_range),
+                                 lengths=_spec(self.cfg.task_lengths))
             res = run_episodes(self.model, self.venv, cfg, self.cfg.eval_episodes, seed=10 ** 6 + self.iter)
             out[f"eval_hard_{n}"] = res["success_rate"]
         self.venv.set_cfg(self._task_cfg())
@@ -610,3 +618,8 @@ class ScalarLog:
             if isinstance(v, (int, float)) and math.isfinite(v):
                 self.tb.add_scalar(k, v, row.get("env_steps", 0))
         self.tb.flush()
+
+
+def _spec(lengths) -> tuple:
+    """TrainConfig.task_lengths (JSON lists after a resume) as TaskConfig.lengths."""
+    return tuple(tuple(v) if isinstance(v, (list, tuple)) else float(v) for v in lengths or ())
