@@ -162,7 +162,7 @@ def run(args) -> int:
     local = tuple(c for c in ("designer", "planner", "twin") if c not in args.remote)
     opts = from_flags(BuildOptions, args, policy=default_policy(args.policy), arm=args.arm or "twin",
                       seed=args.seed, designer=designer, serve_local=local,
-                      config=load_config(args.config) if args.config else None,
+                      config=load_config(args.config) if args.config else None, config_file=args.config or "",
                       search=1 if designer == "scripted" else args.search,
                       approve=ask_operator if args.step else None, continues=continues)
     result = run_build(scene, opts, bus=bus_from_args(args))

@@ -2,6 +2,7 @@
 served elsewhere), the controller, and what the operator gets back."""
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -136,6 +137,7 @@ class BuildOptions:
     live_host: str = field(default="127.0.0.1", metadata=flag(
         "--live-host", metavar="ADDR", help="the address --live listens on (default: loopback only)"))
     config: object = None                  # CellConfig (None: the packaged one)
+    config_file: str = ""                  # where it was read from (the recording names it)
     serve_local: tuple = ("designer", "planner", "twin")   # the rest are served elsewhere on the bus
     camera: str | None = field(default=None, metadata=flag(
         "--camera", metavar="SOURCE",
@@ -222,6 +224,7 @@ def run_build(scene: Scene, opts: BuildOptions, bus=None) -> BuildResult:
                       "ground truth: every scan reads the twin's state (--ground-truth), no camera"),
                 camera=camera, hand_eye=dict(source=cfg.camera.hand_eye.source, mount=mount.tolist()),
                 designer=o.designer, policy_path=str(o.policy or ""), physics="twin",
+                cell_config=dict(file=o.config_file, tasks=dataclasses.asdict(cfg.tasks)),
                 continues=o.continues.path if o.continues else "")).start()
         if "twin" in o.serve_local:
             twin, _ = serve_twin(bus, scene, low_level=o.low_level, gui=o.gui, seed=o.seed, hw=hw)

@@ -237,7 +237,9 @@ class Trainer:
         """Recorded initial scenes become tasks; scenes right before a failure seed the PMR
         store at the highest priority a TD error can have (1, by the clipping)."""
         from cell.trainer.recorded import as_task, load_recordings, restart_items
-        self.recorded = load_recordings(folder)
+        tasks = ({"lengths": [list(v) if isinstance(v, (list, tuple)) else v for v in self.cfg.task_lengths],
+                  "gap": list(self.cfg.gap_range)} if self.cfg.task_lengths else {})
+        self.recorded = load_recordings(folder, tasks=tasks)
         self.recorded_tasks = [as_task(s) for s in self.recorded.tasks]
         if self.recorded.restarts and self.cfg.pmr != "none":
             states, obs, sky, gaps, ns = restart_items(self.recorded.restarts, self.cfg.seed)

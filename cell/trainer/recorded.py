@@ -62,8 +62,9 @@ def _unsupported_versions(path) -> set:
     return bad
 
 
-def read_run(path):
-    """-> (initial Scene, [restart Scenes]) of one recording; raises ValueError with the reason."""
+def read_run(path, meta: dict | None = None):
+    """-> (initial Scene, [restart Scenes]) of one recording; raises ValueError with the reason.
+    `meta`, when given, gets the recording's cell [tasks] table (key "tasks")."""
     from cell.runtime.replay import read_recording
     try:
         rec = read_recording(path)
@@ -90,22 +91,42 @@ def read_run(path):
     verdicts = [r.msg for r in rec.messages if isinstance(r.msg, Verdict)]
     if not (verdicts and verdicts[-1].success):
         restarts += scenes[-LAST_SCANS:]
+    if meta is not None:
+        meta["tasks"] = _recorded_tasks(rec.run)
     return scenes[0], restarts
 
 
-def load_recordings(folder, flag: str = "--from-recordings") -> RecordedSet:
+def _recorded_tasks(run: dict) -> dict:
+    """The [tasks] table of the cell configuration a recording was made with ({} for the
+    packaged tasks, and for recordings from before the cell config was recorded)."""
+    t = (run or {}).get("cell_config", {}).get("tasks") or {}
+    return {"lengths": t.get("lengths", []), "gap": t.get("gap", [])} if t.get("lengths") else {}
+
+
+def _same_tasks(a: dict, b: dict) -> bool:
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def load_recordings(folder, flag: str = "--from-recordings", tasks: dict | None = None) -> RecordedSet:
     """The tasks and failure states of a folder's recordings; a skipped one is said once the set
-    is usable (none usable: one line naming the first reason)."""
+    is usable (none usable: one line naming the first reason). `tasks`: the [tasks] table
+    (lengths, gap; {} the packaged tasks) the recordings must have been made with; one made on
+    another cell configuration is refused."""
     folder = Path(folder)
     if not folder.is_dir():
         raise UsageError(f"{flag} {folder}: no such folder")
     out = RecordedSet()
     for path in sorted(folder.glob("*.mcap")):
         try:
-            task, restarts = read_run(path)
+            meta = {}
+            task, restarts = read_run(path, meta)
         except ValueError as e:
             out.skipped.append((path.name, str(e)))
             continue
+        if tasks is not None and not _same_tasks(meta["tasks"], tasks):
+            theirs = meta["tasks"] or "the packaged tasks"
+            raise UsageError(f"{flag} {folder}: {path.name} was recorded on another cell configuration "
+                             f"(tasks {theirs}), not this training's ({tasks or 'the packaged tasks'})")
         out.tasks.append(task)
         out.restarts += restarts
         out.files.append(dict(file=path.name, sha256=sha256(path), tasks=1, restarts=len(restarts)))

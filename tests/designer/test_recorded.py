@@ -65,3 +65,44 @@ def test_old_schema_version_is_refused_by_name(tmp_path):
         w.finish()
     with pytest.raises(ValueError, match="'scene' v0"):
         read_run(tmp_path / "old.mcap")
+
+
+@pytest.fixture(scope="module")
+def cell_recordings(tmp_path_factory):
+    """A scripted build on cells/short-blocks.toml with perception in every scan (teleported
+    placements: the scans are what is under test, not the motions)."""
+    from pathlib import Path
+
+    from cell.core.config import load_config
+    from cell.core.tasks import task_config_of
+    short = Path(__file__).resolve().parents[2] / "cells" / "short-blocks.toml"
+    d = tmp_path_factory.mktemp("cellrec")
+    cfg = load_config(short)
+    scene = task_from_seed(7, task_config_of(cfg.tasks))
+    r = run_build(scene, BuildOptions("", designer="scripted", low_level="teleport", out=str(d / "run0.mcap"),
+                                      display=None, max_steps=2, search=1, config=cfg, config_file=str(short)))
+    assert r.report.fault is None, r.report.fault
+    return d, cfg, scene
+
+
+def test_a_recording_with_perception_scans_gives_the_perceived_scenes(cell_recordings):
+    d, _, truth = cell_recordings
+    rec = read_recording(d / "run0.mcap")
+    from cell.core.messages import SceneMsg
+    scans = [m.msg for m in rec.messages if isinstance(m.msg, SceneMsg) and m.msg.stage == "scan"]
+    assert scans and all(s.source == "perception" for s in scans)
+    task, _ = read_run(d / "run0.mcap")
+    seen = scans[0].to_scene()
+    assert task.to_json() == seen.validate().to_json()          # what the camera saw ...
+    err = max(abs(a.pos[1] - b.pos[1]) + abs(a.length - b.length) for a, b in zip(task.blocks, truth.blocks))
+    assert 0 < err < 0.01                                          # ... a few millimetres off the truth
+
+
+def test_a_recording_of_another_cell_configuration_is_refused_with_one_line(cell_recordings):
+    from cell.core.errors import UsageError
+    d, cfg, _ = cell_recordings
+    own = {"lengths": cfg.tasks.lengths, "gap": cfg.tasks.gap}
+    assert len(load_recordings(d, tasks=own).tasks) == 1
+    with pytest.raises(UsageError) as e:
+        load_recordings(d, tasks={})
+    assert "recorded on another cell configuration" in str(e.value) and "\n" not in str(e.value)
