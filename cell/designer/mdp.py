@@ -96,7 +96,11 @@ class DesignEnv:
 
     def step(self, action):
         """-> obs, reward, truncated, info (success, substeps, moved, out_of_reach)."""
-        pl = decode(action)
+        return self.place(decode(action))
+
+    def place(self, pl):
+        """step() for a continuous Placement (None: the no-op), under the same low level: the
+        scripted designer's instructions and refined ones go through here."""
         if pl is not None and pl.index >= self.n:      # an absent slot: nothing to move
             pl = None
         substeps, oor, plan_failed = 0, False, None

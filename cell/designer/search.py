@@ -56,9 +56,9 @@ from multiprocessing.connection import wait as mp_wait
 import numpy as np
 import torch
 
-from cell.core.scene import MAX_BLOCKS, SLOT_Z, SLOTS, Scene
-from cell.designer.mdp import DesignEnv, pad_skyline
-from cell.designer.spec import HORIZON, N_BINS, Placement, decode, in_reach, observe
+from cell.core.scene import MAX_BLOCKS, Scene
+from cell.designer.mdp import DesignEnv
+from cell.designer.spec import HORIZON, N_BINS, Placement, decode, observe
 from cell.sim_twin.world import FAST, scene_from_state
 
 NOOP = (0, 0, 0, 0)
@@ -130,23 +130,11 @@ def carry_out(env: DesignEnv, instr) -> Outcome:
 
 
 def _step_placement(env: DesignEnv, pl: Placement | None) -> Outcome:
-    """DesignEnv.step for a continuous placement (the scripted designer's instructions)."""
-    if pl is not None and pl.index >= env.n:
-        pl = None
-    substeps, oor = 0, False
-    w = env.world
-    if pl is not None:
-        if in_reach(pl.pos, pl.quat, w.lengths[pl.index], env.faces()):
-            w.teleport(pl.index, pl.pos, pl.quat)
-        else:
-            sx, sy = SLOTS[pl.index]
-            w.teleport(pl.index, (sx, sy, SLOT_Z), (0, 0, 0, 1))
-            oor = True
-        substeps = w.settle()
-    heights, counts = w.skyline()
-    env.t += 1
-    return Outcome(env.get_state(), env.observe(), bool(counts.all()), oor, pl is not None, substeps,
-                   pad_skyline(heights))
+    """DesignEnv.step for a continuous placement (the scripted designer's instructions), under
+    the env's low level."""
+    _, _, _, info = env.place(pl)
+    return Outcome(env.get_state(), env.observe(), info["success"], info["out_of_reach"], info["moved"],
+                   info["substeps"], info["skyline"])
 
 
 # -- simulators: in-process and a worker pool -------------------------------------------------------
