@@ -11,7 +11,7 @@ from cell.core.errors import UsageError
 from cell.core.tasks import task_config_of, task_from_seed
 
 ROOT = Path(__file__).resolve().parents[1]
-SHORT = ROOT / "cells" / "short-blocks.toml"
+SHORT = ROOT / "cells" / "short-piers.toml"
 
 
 def test_the_shipped_cell_draws_its_own_blocks_and_gaps():
@@ -19,10 +19,10 @@ def test_the_shipped_cell_draws_its_own_blocks_and_gaps():
     cfg = task_config_of(load_config(SHORT).tasks)
     for seed in range(20):
         s = task_from_seed(seed, cfg)
-        lengths = sorted(b.length for b in s.blocks)
-        assert len(lengths) == 7 and lengths[4:6] == [0.2, 0.2]
-        assert all(0.08 <= x <= 0.12 for x in lengths[:4]) and 0.30 <= lengths[6] <= 0.34
-        assert 0.45 <= s.gap <= 0.60
+        lengths = [b.length for b in s.blocks]
+        assert len(lengths) == 7 and lengths[:3] == [0.19] * 3
+        assert all(0.10 <= x <= 0.18 for x in lengths[3:5]) and all(0.22 <= x <= 0.25 for x in lengths[5:])
+        assert 0.40 <= s.gap <= 0.60
 
 
 def test_no_table_is_the_papers_tasks():
@@ -61,7 +61,7 @@ def test_cell_eval_reads_the_scripted_designer_on_the_cells_tasks(tmp_path):
     assert rc == 0, err
     r = json.loads(out.strip().splitlines()[-1])
     assert r["designer"] == "scripted" and r["policy"] is None and r["episodes"] == 3
-    assert r["gap"] == [0.45, 0.60] and r["config"] == str(SHORT)
+    assert r["gap"] == [0.40, 0.60] and r["config"] == str(SHORT)
 
 
 def test_train_and_eval_refuse_a_config_without_tasks(tmp_path):
@@ -78,6 +78,6 @@ def test_train_takes_the_cells_blocks_and_gap():
     p = argparse.ArgumentParser()
     train.add_args(p)
     cfg = train._config_from_args(p.parse_args(["--config", str(SHORT)]))
-    assert cfg.n_choices == (7,) and tuple(cfg.gap_range) == (0.45, 0.60)
-    assert cfg.task_lengths[0] == 0.2 and list(cfg.task_lengths[6]) == [0.30, 0.34]
+    assert cfg.n_choices == (7,) and tuple(cfg.gap_range) == (0.40, 0.60)
+    assert cfg.task_lengths[0] == 0.19 and list(cfg.task_lengths[6]) == [0.22, 0.25]
     assert cfg.cell_config == str(SHORT)

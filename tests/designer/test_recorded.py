@@ -69,13 +69,13 @@ def test_old_schema_version_is_refused_by_name(tmp_path):
 
 @pytest.fixture(scope="module")
 def cell_recordings(tmp_path_factory):
-    """A scripted build on cells/short-blocks.toml with perception in every scan (teleported
+    """A scripted build on cells/short-piers.toml with perception in every scan (teleported
     placements: the scans are what is under test, not the motions)."""
     from pathlib import Path
 
     from cell.core.config import load_config
     from cell.core.tasks import task_config_of
-    short = Path(__file__).resolve().parents[2] / "cells" / "short-blocks.toml"
+    short = Path(__file__).resolve().parents[2] / "cells" / "short-piers.toml"
     d = tmp_path_factory.mktemp("cellrec")
     cfg = load_config(short)
     scene = task_from_seed(7, task_config_of(cfg.tasks))
