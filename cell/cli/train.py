@@ -248,10 +248,11 @@ def run(args) -> int:
         save_policy(export, trainer.model, dict(
             name=export.name, low_level=cfg.low_level,
             recordings=trainer.recorded.files if trainer.recorded else [],
-            parent=cfg.init,
+            parent=cfg.init, cell_config=cfg.cell_config or None,
             training=dict(env_steps=trainer.env_steps, hours=round(trainer.train_seconds / 3600, 3),
                           iterations=trainer.iter, config=asdict(cfg), stints=card_stints + [this_stint()]),
-            evaluation=dict(during_training=evals, protocol="argmax, no restarts, hard gap range per N")),
+            evaluation=dict(during_training=evals, protocol="argmax, no restarts, " + (
+                f"the tasks of {cfg.cell_config}" if cfg.cell_config else "hard gap range per N"))),
             aux=trainer.aux)
 
     def checkpoint():

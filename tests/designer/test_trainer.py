@@ -302,3 +302,16 @@ def test_the_card_names_the_policy_a_run_started_from_through_every_resume(tmp_p
     assert main(["train", "--resume", str(run), "--export", str(export), "--steps", "240", "--quiet"]) == 0
     assert json.loads((run / "config.json").read_text())["init"] == str(start)
     assert json.loads((export / CARD).read_text())["parent"] == str(start)
+
+
+def test_training_on_a_cells_own_tasks_names_its_config_and_evaluates_on_them(tmp_path):
+    from pathlib import Path
+    short = str(Path(__file__).resolve().parents[2] / "cells" / "short-piers.toml")
+    run, export = tmp_path / "r", tmp_path / "e"
+    assert main(["train", "--run", str(run), "--export", str(export), "--config", short, "--steps", "60",
+                 "--envs", "2", "--workers", "2", "--steps-per-iter", "30", "--minibatch", "60",
+                 "--eval-every", "1", "--eval-episodes", "1", "--quiet"]) == 0
+    card = json.loads((export / CARD).read_text())
+    assert card["cell_config"] == short and card["training"]["config"]["n_choices"] == [7]
+    assert "eval_hard_7" in card["evaluation"]["during_training"]
+    assert short in card["evaluation"]["protocol"]
