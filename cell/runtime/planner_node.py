@@ -62,6 +62,11 @@ class PlannerService:
         scene = Scene.from_dict(req.scene) if req.scene else Scene(cliffs=[], blocks=[])
         T = np.asarray(req.T_table_cam, float).reshape(4, 4)
         t0 = time.perf_counter()
+        from cell.planner.failures import Failure
         with self._lock:
             result = plan_view(self._views.planner, scene, T, self.mount, req.q_start, req.name)
+            if not result.ok and result.failure == Failure.NO_PATH_IN_TIME:
+                # RRT out of its time (a loaded host): one more draw, as a pick-and-place gets,
+                # before a scan's viewpoint counts as refused (which ends the build)
+                result = plan_view(self._views.planner, scene, T, self.mount, req.q_start, req.name)
         return plan_to_msg(result, req.step, time.perf_counter() - t0)

@@ -36,3 +36,24 @@ def test_other_refusals_are_not_drawn_again():
     scene, pl = make_scene([0.2], gap=0.3), Placement(0, 0.5, 0.1, 0.0)
     mp = _node(PlanResult(False, Failure.GOAL_IN_COLLISION, "transfer"), PlanResult(True))
     assert not mp.plan(scene, pl, 0).ok and mp.planner.calls == 1
+
+
+def test_a_scan_viewpoint_out_of_time_is_drawn_again_once(monkeypatch):
+    import threading
+
+    import numpy as np
+
+    import cell.planner.viewpoints as viewpoints
+    from cell.core.messages import ViewRequest
+    from cell.runtime.planner_node import PlannerService
+    answers = [PlanResult(False, Failure.NO_PATH_IN_TIME, "view"), PlanResult(False, Failure.NO_PATH_IN_TIME, "view")]
+    calls = []
+    monkeypatch.setattr(viewpoints, "plan_view", lambda *a, **k: calls.append(1) or answers.pop(0))
+    node = PlannerService.__new__(PlannerService)     # no bus, no planning world: the answers are given
+    node._views, node.mount, node._lock, node.seed = _node(), np.eye(4), threading.Lock(), 0
+    req = ViewRequest(name="table view 2", T_table_cam=np.eye(4).ravel().tolist(), q_start=[0.0] * 7, scene=None, step=0)
+    msg = node.plan_view(req)
+    assert not msg.ok and len(calls) == 2
+    answers[:] = [PlanResult(False, Failure.GOAL_IN_COLLISION, "view")]
+    calls.clear()
+    assert not node.plan_view(req).ok and len(calls) == 1
