@@ -61,6 +61,9 @@ def add_args(p):
     p.add_argument("--md", default=str(DOCS / "search.md"), help="markdown file to put the table in ('' = none)")
     p.add_argument("--png", default=None, help="bar chart (default docs/search.png, docs/search-motion.png "
                                                 "with --low-level motion; '' = none)")
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="also the rows with refinement inside the bin, N poses per instruction (open loop, "
+                        "the largest K's search, the snapped scripted designer; 0: none)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -86,6 +89,12 @@ def variants(args) -> list:
              dict(kind="search", k=DEFAULT_SEARCH_K, beam=1, budget=DEFAULT_BUDGET_S, scripted=True))]
     out += [("scripted (b)", dict(kind="scripted")), ("scripted, snapped to bins", dict(kind="scripted_q"))]
     out += [(f"random K={k} (c)", dict(kind="random", k=k, beam=args.beam, budget=args.budget)) for k in rks]
+    r = getattr(args, "refine", 0)
+    if r:
+        out += [(f"open loop + refinement ({r} poses)", dict(kind="open", refine=r)),
+                (f"search K={DEFAULT_SEARCH_K} + refinement ({r} poses)",
+                 dict(kind="search", k=DEFAULT_SEARCH_K, beam=args.beam, budget=args.budget, refine=r)),
+                (f"scripted, snapped to bins + refinement ({r} poses)", dict(kind="scripted_q", refine=r))]
     return out
 
 
@@ -121,20 +130,21 @@ def _designer(name, spec):
     if name not in made:
         m, seed, h, f = _W["model"], _W["seed"], _W["horizon"], _W["check"]
         kind = spec["kind"]
+        r = spec.get("refine", 0)
         if kind == "open":
-            d = baselines.open_loop(m, seed=seed, horizon=h, feasible=f)
+            d = baselines.open_loop(m, seed=seed, horizon=h, feasible=f, refine=r)
         elif kind == "search":
             # the build default: with the motion low level the scripted plan goes first (cell build)
             sc = spec.get("scripted", False) and ("first" if f is not None else True)
             d = Search(m, k=spec["k"], beam=spec["beam"], budget_s=spec["budget"], workers=0, seed=seed, horizon=h,
-                       scripted=sc, feasible=f)
+                       scripted=sc, feasible=f, refine=r)
         elif kind == "random":
             d = baselines.random_search(m, spec["k"], budget_s=spec["budget"], seed=seed, beam=spec["beam"], horizon=h,
                                         feasible=f)
         elif kind == "scripted":
             d = baselines.Scripted(feasible=f)
         elif kind == "scripted_q":
-            d = baselines.Scripted(quantize=True, feasible=f)
+            d = baselines.Scripted(quantize=True, feasible=f, refine=r, model=m if r else None)
         elif kind == "ceiling":
             d = baselines.Ceiling(m, k=spec["k"], beam=spec["beam"], seed=seed, budget_s=spec["budget"], feasible=f)
             d.search.horizon = h

@@ -136,6 +136,9 @@ def run(args) -> int:
         raise UsageError(f"--video: expected a .mp4 file, got {args.video}")
     if args.search < 1 or not 0 < args.budget < float("inf"):
         raise UsageError("--search must be >= 1 and --budget > 0")
+    from cell.designer.refine import MAX_REFINE
+    if not 0 <= args.refine <= MAX_REFINE:
+        raise UsageError(f"--refine: 0..{MAX_REFINE} poses per instruction, got {args.refine}")
     if args.out and not args.out.endswith(".mcap"):
         raise UsageError(f"--out: a recording must end in .mcap, got {args.out}")
     from cell.cli.common import check_inputs

@@ -21,6 +21,8 @@ def add_args(p):
                         "step is refused, as with the motion generator (no release force)")
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="try each binned instruction at up to N poses inside its bin and send the best (0: the grid)")
     p.add_argument("--json", action="store_true")
 
 
@@ -30,16 +32,20 @@ def run(args) -> int:
     from cell.sim_twin.world import PROFILES
     if args.search < 1 or not 0 < args.budget < float("inf"):
         raise UsageError(f"--search must be >= 1 and --budget > 0, got {args.search}, {args.budget}")
+    from cell.designer.refine import MAX_REFINE
+    if not 0 <= args.refine <= MAX_REFINE:
+        raise UsageError(f"--refine: 0..{MAX_REFINE} poses per instruction, got {args.refine}")
     scene = scene_from_args(args)
     designer = Designer(args.policy)
     env = DesignEnv(profile=PROFILES[args.profile], seed=args.seed, low_level=args.low_level)
-    if args.search > 1:
+    if args.search > 1 or args.refine:
         from cell.designer.mdp import ClearanceCheck
         from cell.designer.search import Search
         from cell.designer.search import dry_run as search_dry_run
         check = ClearanceCheck() if args.low_level == "clearance" else None   # its simulations refuse alike
         try:
-            with Search(designer.model, k=args.search, budget_s=args.budget, seed=args.seed, feasible=check) as s:
+            with Search(designer.model, k=args.search, budget_s=args.budget, seed=args.seed, feasible=check,
+                        refine=args.refine) as s:
                 steps = search_dry_run(s, env, scene)
         finally:
             if check is not None:
@@ -67,6 +73,6 @@ def run(args) -> int:
         print(f"verdict: {'bridge stands' if ok else 'no bridge'} after {len(steps)} steps "
               f"(gap {scene.gap * 100:.1f} cm, policy {args.policy})")
     if args.json:
-        print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy, search=args.search,
+        print(json.dumps(dict(success=ok, steps=rows, gap=scene.gap, policy=args.policy, search=args.search, refine=args.refine,
                               low_level=args.low_level)))
     return 0 if ok else 1

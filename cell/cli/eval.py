@@ -10,6 +10,8 @@ import os
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
+
 from cell.core.errors import UsageError
 from cell.core.paths import DEFAULT_TELEPORT_POLICY
 from cell.core.tasks import HEADLINE
@@ -45,6 +47,10 @@ def add_args(p):
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--search", type=int, default=1, metavar="K", help="design search with K candidates per step")
     p.add_argument("--budget", type=float, default=30.0, metavar="S", help="search budget per bridge, s")
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="try each binned instruction at up to N poses inside its bin in the twin and send "
+                        "the best (designer/refine.py; 0: the paper's grid)")
+    p.add_argument("--refine-budget", type=float, default=5.0, metavar="S", help="refinement seconds per instruction")
     p.add_argument("--report", metavar="FILE", help="write the JSON report here (default: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar on stderr (also CELL_NO_PROGRESS=1)")
     p.add_argument("--png", help="PNG grid of final structures")
@@ -67,6 +73,11 @@ def run(args) -> int:
         raise UsageError(f"--gap-min/--gap-max: need 0 < min <= max (metres), got {args.gap_min}, {args.gap_max}")
     if args.search < 1 or not 0 < args.budget < float("inf"):
         raise UsageError("--search must be >= 1 and --budget > 0")
+    from cell.designer.refine import MAX_REFINE
+    if not 0 <= args.refine <= MAX_REFINE or not 0 < args.refine_budget < float("inf"):
+        raise UsageError(f"--refine: 0..{MAX_REFINE} poses per instruction; --refine-budget: seconds above 0")
+    if args.refine and args.designer == "scripted":
+        raise UsageError("--refine: the scripted designer's poses are continuous already")
     if args.episodes < 1:
         raise UsageError("--episodes: must be >= 1")
     if args.envs < 1 or args.seed < 0:
@@ -89,9 +100,9 @@ def run(args) -> int:
         from cell.trainer.recorded import as_task, load_recordings
         recorded = tuple(as_task(s) for s in load_recordings(args.tasks_from, flag="--tasks-from").tasks)
         ns = [0]
-    results, finals, refusals, endings = [], [], Counter(), Counter()
+    results, finals, refusals, endings, design_s = [], [], Counter(), Counter(), []
     feasible = None
-    if (args.search > 1 or args.designer != "policy") and args.low_level == "motion":
+    if (args.search > 1 or args.designer != "policy" or args.refine) and args.low_level == "motion":
         # the search (and the scripted designer) keeps only placements that plan
         from cell.planner.service import PlanCheck
         feasible = PlanCheck(seed=args.seed, repair=repair)
@@ -107,7 +118,7 @@ def run(args) -> int:
             cfg = (TaskConfig(scenes=recorded, mix=1.0) if recorded else cell_tasks or
                    TaskConfig(n_choices=(n,), gap_range=(args.gap_min, args.gap_max)))
             share = args.episodes // len(ns) + (1 if k < args.episodes % len(ns) else 0)
-            if args.designer != "policy":
+            if args.designer != "policy" or (args.refine and args.search == 1):
                 from cell.trainer.evaluate import evaluate_designer
                 with _baseline(args, model, feasible, sigma, repair) as d:
                     r = evaluate_designer(d, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
@@ -116,7 +127,7 @@ def run(args) -> int:
                 from cell.trainer.evaluate import evaluate_search
                 r = evaluate_search(model, cfg, share, seed=args.seed * 100 + n, k=args.search,
                                     budget_s=args.budget, keep_final=bool(args.png), feasible=feasible,
-                                    progress=bar)
+                                    progress=bar, refine=args.refine, refine_budget_s=args.refine_budget)
             else:
                 r = run_episodes(model, venv, cfg, share, seed=args.seed * 100 + n, keep_final=bool(args.png),
                                  sample=args.sample, on_refusal=args.on_refusal, progress=bar)
@@ -124,15 +135,19 @@ def run(args) -> int:
                 endings.update(r["endings"])
             results += r["outcomes"]
             finals += r.get("final_states", [])
+            design_s += r.get("design_s", [])
     out = summarise(results)
     out["outcomes"] = [list(r) for r in results]   # (N, built, gap) per episode: cell/bench/paired.py
-    if args.search == 1 and args.designer == "policy":     # the low level's refusals by phase and reason (every repeat counted)
+    if design_s:                 # a designer that designs whole bridges in the twin: its time per bridge
+        out.update(design_s_median=float(np.median(design_s)), design_s_p95=float(np.percentile(design_s, 95)))
+    if args.search == 1 and args.designer == "policy" and not args.refine:     # the low level's refusals by phase and reason (every repeat counted)
         out["refusals"] = dict(refusals.most_common())
         out["on_refusal"] = args.on_refusal
         out["endings"] = dict(endings)
     gap = list(cell_tasks.gap_range) if cell_tasks is not None else [args.gap_min, args.gap_max]
     out.update(designer=args.designer, policy=str(args.policy) if args.designer != "scripted" else None,
                low_level=args.low_level, search=_k(args), gap=gap, config=args.config,
+               refine=dict(poses=args.refine, budget_s=args.refine_budget) if args.refine else None,
                seed=args.seed, blocks=ns, repair=bool(repair),
                repair_m=list(repair_radius(repair) or ()), actions="sampled" if args.sample else "argmax",
                release_push=dict(sigma_n=sigma, held_s=PUSH_DT))   # the impulse of docs/reference.md §7
@@ -190,8 +205,11 @@ def _baseline(args, model, feasible, sigma, repair):
     if args.designer == "scripted":
         return baselines.Scripted(feasible=feasible, env_kw=env_kw)
     from cell.designer.search import Search
+    refine = dict(refine=args.refine, refine_budget_s=args.refine_budget)
+    if args.designer == "policy":            # the open loop, refined
+        return baselines.open_loop(model, seed=args.seed, feasible=feasible, env_kw=env_kw, **refine)
     return Search(model, k=_k(args), budget_s=args.budget, seed=args.seed, feasible=feasible, env_kw=env_kw,
-                  scripted="first" if args.low_level == "motion" else True)
+                  scripted="first" if args.low_level == "motion" else True, **refine)
 
 
 def _repair(args):

@@ -265,7 +265,7 @@ class Search:
                  workers: int | None = None, seed: int = 0, feasible=None, proposer: str = "policy",
                  temperature: float = 1.0, horizon: int = HORIZON, anchor: bool | None = None,
                  max_draws: int = 8, scripted: bool = False, joint_gap: float | None = None,
-                 env_kw: dict | None = None):
+                 env_kw: dict | None = None, refine: int = 0, refine_budget_s: float | None = 5.0):
         if k < 1 or beam < 1:
             raise ValueError(f"k and beam must be >= 1, got k={k}, beam={beam}")
         if proposer not in ("policy", "random"):
@@ -304,6 +304,13 @@ class Search:
         self._bridge_deadline = None
         self._bridge_started = False
         self.sims = 0
+        # refinement inside the bin (designer/refine.py): each binned instruction the design
+        # keeps is tried at up to `refine` poses within its bin; 0 is the paper's grid
+        self.refiner = None
+        if refine > 1:
+            from cell.designer.refine import Refiner
+            self.refiner = Refiner(lambda jobs, deadline: self._run(jobs, deadline), self._values, refine,
+                                   refine_budget_s)
 
     # -- lifecycle --------------------------------------------------------------------------------
     def close(self):
@@ -347,10 +354,7 @@ class Search:
 
     # -- policy -------------------------------------------------------------------------------------
     def _values(self, obs_list) -> np.ndarray:
-        if self.model is None or not obs_list:
-            return np.zeros(len(obs_list))
-        with torch.no_grad():
-            return self.model.value(torch.as_tensor(np.stack(obs_list))).double().numpy()
+        return values_of(self.model, obs_list)
 
     def _argmax(self, obs) -> tuple:
         with torch.no_grad():
@@ -433,7 +437,7 @@ class Search:
             if not self._is_feasible(p, ch.actions[-1]):
                 continue
             seen.add(dg)
-            kept.append(ch)
+            kept.append(self._refined_child(p, ch) if self.refiner is not None else ch)
             if len(kept) >= self.beam:
                 break
         if not kept:                                     # nothing feasible: the no-op, simulated
@@ -444,6 +448,20 @@ class Search:
                           key=lambda ch: (not ch.success, -ch.value, ch.order))[:self.beam]
         info = dict(depth=t, proposed=sum(len(c) for c in cands), simulated=len(done))
         return kept, exhausted, info
+
+    def _refine(self, parent: Node, instr):
+        """The best pose inside instr's bin from parent (designer/refine.py), simulated."""
+        self.refiner.feasible = lambda _state, pl: self._is_feasible(parent, pl)
+        return self.refiner.refine(parent.state, instr)[0]
+
+    def _refined_child(self, parent: Node, ch: Node) -> Node:
+        instr = self._refine(parent, ch.actions[-1])
+        if instr is ch.actions[-1]:
+            return ch
+        (o,), _ = self._run([(parent.state, instr)])      # simulated by the refiner: from the cache
+        v = float(self._values([o.obs])[0])
+        return Node(o.state, o.obs, parent.actions + (instr,), parent.states + (parent.state,), o.success, v,
+                    order=ch.order)
 
     def _is_feasible(self, parent: Node, instr) -> bool:
         pl = instr if isinstance(instr, Placement) else decode(instr)
@@ -473,6 +491,8 @@ class Search:
             a = self._argmax(nd.obs)
             if not self._is_feasible(nd, a):
                 a = NOOP                                  # a failed plan acts as a no-op
+            elif self.refiner is not None:
+                a = self._refine(nd, a)
             (o,), _ = self._run([(nd.state, a)])
             nd = Node(o.state, o.obs, nd.actions + (a,), nd.states + (nd.state,), o.success)
             if o.success:
@@ -600,6 +620,14 @@ class Search:
         info.update(predicted_success=bool(plan.success and i == len(plan.actions) - 1),
                     plan_success=plan.success, next_state=nxt, plan_steps=len(plan.actions))
         return a, info
+
+
+def values_of(model, obs_list) -> np.ndarray:
+    """The value head of `model` on observations (zeros without a model)."""
+    if model is None or not obs_list:
+        return np.zeros(len(obs_list))
+    with torch.no_grad():
+        return model.value(torch.as_tensor(np.stack(obs_list))).double().numpy()
 
 
 def dry_run(search: Search, env: DesignEnv, scene: Scene, stop_on_success: bool = True) -> list:

@@ -115,6 +115,10 @@ class BuildOptions:
              f"(default {DEFAULT_SEARCH_K}; 1 = the paper's open-loop designer)"))
     budget: float = field(default=DEFAULT_BUDGET_S, metadata=flag(
         "--budget", type=float, metavar="S", help=f"design search budget per bridge, s (default {DEFAULT_BUDGET_S:g})"))
+    refine: int = field(default=0, metadata=flag(
+        "--refine", type=int, metavar="N",
+        help="try each binned instruction at up to N poses inside its bin in the twin and send the best "
+             "(designer/refine.py; default 0: the paper's grid)"))
     scripted_anchor: bool | str | None = None   # the search's scripted plan (None: by designer and low level)
     plan_check: bool = True                # the search asks the planner for every placement it keeps
     low_level: str = field(default="motion", metadata=flag(
@@ -166,11 +170,12 @@ def _designer_node(bus, o: BuildOptions):
     if anchor is None:
         anchor = (o.designer == "search") and ("first" if o.low_level == "motion" else True)
     feasible = None
-    if o.low_level == "motion" and o.designer != "scripted" and o.search > 1 and o.plan_check:
+    if o.low_level == "motion" and o.designer != "scripted" and (o.search > 1 or o.refine) and o.plan_check:
         from cell.planner.service import PlanCheck
         feasible = PlanCheck(seed=o.seed, link_pad=_link_pad(o))
     return DesignerService(bus, o.policy, scripted=(o.designer == "scripted"), search_k=o.search,
-                           search_budget=o.budget, seed=o.seed, feasible=feasible, scripted_anchor=anchor)
+                           search_budget=o.budget, seed=o.seed, feasible=feasible, scripted_anchor=anchor,
+                           refine=o.refine)
 
 
 def _link_pad(o: BuildOptions) -> float:

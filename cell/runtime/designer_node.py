@@ -9,16 +9,16 @@ class DesignerService:
     """Serves rpc/design with a learned policy (`policy` folder) or the scripted baseline."""
 
     def __init__(self, bus, policy: str | None = None, scripted: bool = False, search_k: int = 1,
-                 search_budget: float = 30.0, seed: int = 0, feasible=None, scripted_anchor=False):
+                 search_budget: float = 30.0, seed: int = 0, feasible=None, scripted_anchor=False, refine: int = 0):
         from cell.designer.designer import Designer
         self.bus = bus
         self.scripted = scripted
         self.designer = None if scripted else Designer(policy)
         self.search = None
-        if not scripted and search_k > 1:
+        if not scripted and (search_k > 1 or refine):
             from cell.designer.search import Search
             self.search = Search(self.designer.model, k=search_k, budget_s=search_budget, seed=seed,
-                                 feasible=feasible, scripted=scripted_anchor)
+                                 feasible=feasible, scripted=scripted_anchor, refine=refine)
         self._loop = None
         bus.serve(RPC_DESIGN, self.design)
         bus.declare_alive("designer")

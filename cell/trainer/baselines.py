@@ -48,6 +48,7 @@ class _Sequence:
     def __init__(self, sim=None, feasible=None):
         self.sim = sim or LocalSim()
         self.feasible = feasible
+        self.refiner = None
 
     def run(self, state, instrs, horizon: int = HORIZON):
         actions, states, success, sims = [], [], False, 0
@@ -55,6 +56,11 @@ class _Sequence:
             pl = as_placement(ins)
             if self.feasible is not None and pl is not None and not self.feasible(scene_from_state(state)[0], pl):
                 ins = NOOP                        # a failed plan: nothing moves
+            elif self.refiner is not None and pl is not None:
+                if self.feasible is not None:
+                    self.refiner.feasible = lambda s, p: self.feasible(scene_from_state(s)[0], p)
+                ins, info = self.refiner.refine(state, ins)
+                sims += info.get("simulated", 0)
             (o,), _ = self.sim.run([(state, ins)])
             sims += 1
             actions.append(ins)
@@ -72,10 +78,15 @@ class Scripted:
     """(b) the scripted geometric designer. `quantize=True` snaps every placement to the
     policy's action bins (what the learned designer could express)."""
 
-    def __init__(self, quantize: bool = False, feasible=None, env_kw: dict | None = None):
+    def __init__(self, quantize: bool = False, feasible=None, env_kw: dict | None = None, refine: int = 0,
+                 model=None):
         self.quantize = quantize
         self.feasible = feasible
         self._seq = _Sequence(LocalSim(env_kw), feasible=feasible)
+        if refine > 1:       # each snapped instruction tried inside its bin, ranked by `model`'s value head
+            from cell.designer.refine import Refiner
+            from cell.designer.search import values_of
+            self._seq.refiner = Refiner(self._seq.sim.run, lambda obs: values_of(model, obs), refine)
 
     def plan(self, state) -> list:
         scene, _ = scene_from_state(as_state(state))
@@ -95,7 +106,7 @@ class Scripted:
                     no_layout=not instrs, budget_exhausted=False)
         # design time: the plan, and with the motion low level its plan checks (asked while the
         # twin carries the placements out, one simulation each: ~5 ms, counted too)
-        design_s = plan_s if self.feasible is None else time.monotonic() - t0
+        design_s = plan_s if self.feasible is None and self._seq.refiner is None else time.monotonic() - t0
         return DesignResult(actions, states, success, final, design_s, sims, info)
 
     def close(self):

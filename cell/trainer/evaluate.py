@@ -136,11 +136,12 @@ def eval_task_state(i: int, seed: int = 0, cfg=None) -> np.ndarray:
 
 def evaluate_search(model, cfg, episodes: int, seed: int = 0, k: int = 16, beam: int = 1,
                     budget_s: float | None = 30.0, workers: int | None = None, keep_final: bool = False,
-                    feasible=None, progress=None) -> dict:
+                    feasible=None, progress=None, refine: int = 0, refine_budget_s: float | None = 5.0) -> dict:
     """Success of the search over `episodes` evaluation tasks (a bridge standing after some
     step <= horizon), in the format of evaluate.summarise plus design times."""
     from cell.designer.search import Search
-    with Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed, feasible=feasible) as srch:
+    with Search(model, k=k, beam=beam, budget_s=budget_s, workers=workers, seed=seed, feasible=feasible,
+                refine=refine, refine_budget_s=refine_budget_s) as srch:
         out = evaluate_designer(srch, cfg, episodes, seed, keep_final, progress)
     out.update(search=dict(k=k, beam=beam, budget_s=budget_s))
     return out
@@ -158,6 +159,6 @@ def evaluate_designer(designer, cfg, episodes: int, seed: int = 0, keep_final: b
         if progress is not None:
             progress.update()
     out = summarise(results, finals if keep_final else None)
-    out.update(outcomes=results, design_s_median=float(np.median(times)),
+    out.update(outcomes=results, design_s=times, design_s_median=float(np.median(times)),
                design_s_p95=float(np.percentile(times, 95)))
     return out
