@@ -3,6 +3,8 @@
 back from a TrajectoryMsg to the segments a driver plays."""
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import time
 
 import numpy as np
@@ -87,10 +89,30 @@ class MotionPlanner:
         t0 = time.perf_counter()
         result = self.planner.plan(scene, placement, q_start=scene.joints)
         if not result.ok and result.failure == Failure.NO_PATH_IN_TIME:
-            # RRT ran out of its time, which a loaded host makes likely: one more draw before the
-            # cell counts it as a refusal (with the designer out of moves, a refusal can end a build)
-            result = self.planner.plan(scene, placement, q_start=scene.joints)
+            # RRT ran out of its time, which a loaded host makes likely: one more draw, with
+            # RETRY_TIME times the time, before the cell counts it as a refusal (with the designer
+            # out of moves, a refusal can end a build)
+            with patient(self.planner):
+                result = self.planner.plan(scene, placement, q_start=scene.joints)
         return plan_to_msg(result, step, time.perf_counter() - t0)
+
+
+RETRY_TIME = 3.0         # the second draw's RRT time, x the first's
+
+
+@contextlib.contextmanager
+def patient(planner):
+    """A PickPlacePlanner whose RRT attempts get RETRY_TIME times their time limit, for one retry."""
+    motion = getattr(planner, "motion", None)
+    st = getattr(motion, "settings", None)
+    if st is None or st.time_limit is None:
+        yield planner
+        return
+    motion.settings = dataclasses.replace(st, time_limit=st.time_limit * RETRY_TIME)
+    try:
+        yield planner
+    finally:
+        motion.settings = st
 
 
 class PlanCheck:

@@ -51,7 +51,7 @@ class PlannerService:
 
         import numpy as np
 
-        from cell.planner.service import MotionPlanner, plan_to_msg
+        from cell.planner.service import MotionPlanner, patient, plan_to_msg
         from cell.planner.viewpoints import plan_view
         if self._views is None:
             self._views = self.planner or MotionPlanner(seed=self.seed, link_pad=self.link_pad)
@@ -66,7 +66,8 @@ class PlannerService:
         with self._lock:
             result = plan_view(self._views.planner, scene, T, self.mount, req.q_start, req.name)
             if not result.ok and result.failure == Failure.NO_PATH_IN_TIME:
-                # RRT out of its time (a loaded host): one more draw, as a pick-and-place gets,
+                # RRT out of its time (a loaded host): one more, longer draw, as a pick-and-place gets,
                 # before a scan's viewpoint counts as refused (which ends the build)
-                result = plan_view(self._views.planner, scene, T, self.mount, req.q_start, req.name)
+                with patient(self._views.planner):
+                    result = plan_view(self._views.planner, scene, T, self.mount, req.q_start, req.name)
         return plan_to_msg(result, req.step, time.perf_counter() - t0)

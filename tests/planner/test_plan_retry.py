@@ -57,3 +57,16 @@ def test_a_scan_viewpoint_out_of_time_is_drawn_again_once(monkeypatch):
     answers[:] = [PlanResult(False, Failure.GOAL_IN_COLLISION, "view")]
     calls.clear()
     assert not node.plan_view(req).ok and len(calls) == 1
+
+
+def test_the_second_draw_gets_more_time_and_the_planner_its_own_back():
+    from types import SimpleNamespace
+
+    from cell.planner.motion import PlannerSettings
+    from cell.planner.service import RETRY_TIME, patient
+    st = PlannerSettings()
+    planner = SimpleNamespace(motion=SimpleNamespace(settings=st))
+    with patient(planner):
+        assert planner.motion.settings.time_limit == st.time_limit * RETRY_TIME
+        assert planner.motion.settings.attempts == st.attempts
+    assert planner.motion.settings is st
