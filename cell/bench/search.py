@@ -61,6 +61,9 @@ def add_args(p):
     p.add_argument("--md", default=str(DOCS / "search.md"), help="markdown file to put the table in ('' = none)")
     p.add_argument("--png", default=None, help="bar chart (default docs/search.png, docs/search-motion.png "
                                                 "with --low-level motion; '' = none)")
+    p.add_argument("--orders", action="store_true",
+                   help="also the build default with the policy's rollout first and the scripted plan as "
+                        "its fallback (the default order, with the motion low level, is the scripted plan first)")
     p.add_argument("--refine", type=int, default=0, metavar="N",
                    help="also the rows with refinement inside the bin, N poses per instruction (open loop, "
                         "the largest K's search, the snapped scripted designer; 0: none)")
@@ -87,6 +90,10 @@ def variants(args) -> list:
     from cell.runtime.build import DEFAULT_BUDGET_S, DEFAULT_SEARCH_K
     out += [(f"search K={DEFAULT_SEARCH_K} + scripted plan (build default)",
              dict(kind="search", k=DEFAULT_SEARCH_K, beam=1, budget=DEFAULT_BUDGET_S, scripted=True))]
+    if getattr(args, "orders", False):
+        out += [(f"search K={DEFAULT_SEARCH_K}, policy's rollout first, scripted plan as fallback",
+                 dict(kind="search", k=DEFAULT_SEARCH_K, beam=1, budget=DEFAULT_BUDGET_S, scripted=True,
+                      policy_first=True))]
     out += [("scripted (b)", dict(kind="scripted")), ("scripted, snapped to bins", dict(kind="scripted_q"))]
     out += [(f"random K={k} (c)", dict(kind="random", k=k, beam=args.beam, budget=args.budget)) for k in rks]
     r = getattr(args, "refine", 0)
@@ -135,7 +142,7 @@ def _designer(name, spec):
             d = baselines.open_loop(m, seed=seed, horizon=h, feasible=f, refine=r)
         elif kind == "search":
             # the build default: with the motion low level the scripted plan goes first (cell build)
-            sc = spec.get("scripted", False) and ("first" if f is not None else True)
+            sc = spec.get("scripted", False) and ("first" if f is not None and not spec.get("policy_first") else True)
             d = Search(m, k=spec["k"], beam=spec["beam"], budget_s=spec["budget"], workers=0, seed=seed, horizon=h,
                        scripted=sc, feasible=f, refine=r)
         elif kind == "random":
