@@ -40,6 +40,8 @@ def run(args) -> int:
     print(f"stages: {' -> '.join(s['stages']) if s['stages'] else '(no status messages)'}")
     verdict = "none" if v is None else f"{'success' if v['success'] else 'no bridge'} at step {v['step']}"
     print(f"final verdict: {verdict}")
+    if s["designers"]:
+        print("instructions by designer: " + ", ".join(f"{d} {n}" for d, n in s["designers"].items()))
     print("channels:")
     width = max((len(t) for t in s["channels"]), default=0)
     for topic, n in s["channels"].items():

@@ -606,7 +606,8 @@ class Search:
         i = t - t0
         if plan is not None and not refused and 0 <= i < len(plan.actions) and digest(plan.states[i]) == dg:
             a = plan.actions[i]
-            info = dict(replanned=False, t=t, source="plan", design_s=0.0, sims=0)
+            # the kept plan's next step: it came from the part of the design that made the plan
+            info = dict(replanned=False, t=t, source=plan.info.get("source"), design_s=0.0, sims=0)
         else:
             plan = self.design(state, t0=t, deadline=deadline)
             self._plan, i = (plan, t), 0

@@ -85,6 +85,7 @@ class Report:
     answers: list = field(default_factory=list)    # --step: (step, block id, answer) per planned move
     stopped: bool = False                          # --step: the operator stopped the build
     covers: int = 0                                # spare blocks laid over holes near a ray
+    sources: list = field(default_factory=list)    # the source of each executed instruction
 
 
 def _error_summary(report: dict | None) -> dict | None:
@@ -394,6 +395,7 @@ class Controller:
                     continue
                 rep.moves += 1
                 rep.covers += bool(scene.meta.get("cover"))
+                rep.sources.append(ins.source)
                 refused = []
                 if self.scanner is not None:       # the next scan looks where this one moved
                     expected, focus_y = self.scanner.expect(scene, ins), ins.y

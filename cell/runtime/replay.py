@@ -170,6 +170,22 @@ def _read_into(rec: Recording, f):
 
 
 # -- summary and timeline ---------------------------------------------------------------------------
+def designer_of(source: str) -> str:
+    """Which designer gave an instruction, from its `source`: "search-k16+scripted (anchor)" ->
+    "policy rollout", "(scripted)" -> "scripted plan", "(search)" -> "policy search"; the others
+    ("policy", "scripted", "cover") as they are."""
+    part = source[source.find("(") + 1:source.rfind(")")] if "(" in source else source
+    return {"anchor": "policy rollout", "scripted": "scripted plan" if "(" in source else "scripted",
+            "search": "policy search"}.get(part.split(" ")[0], part)
+
+
+def designer_counts(instructions) -> dict:
+    """{designer: moves} over instructions (done ones left out), commonest first."""
+    import collections
+    c = collections.Counter(designer_of(m.source) for m in instructions if not m.done)
+    return dict(c.most_common())
+
+
 def summary(rec: Recording) -> dict:
     stages = list(dict.fromkeys(r.msg.stage for r in rec.of(Status)))     # in order of first appearance
     verdicts = rec.of(Verdict)
@@ -178,7 +194,8 @@ def summary(rec: Recording) -> dict:
             "duration_s": round(rec.duration, 3), "messages": sum(rec.channels.values()),
             "channels": dict(sorted(rec.channels.items())), "stages": stages,
             "final_verdict": None if final is None else {"success": final.success, "step": final.step},
-            "undecodable": rec.undecodable, **({"perception": p} if (p := perception(rec)) else {})}
+            "undecodable": rec.undecodable, "designers": designer_counts(m.msg for m in rec.of(Instruction)),
+            **({"perception": p} if (p := perception(rec)) else {})}
 
 
 _ERRORS = (("centre_mm", "centre_mm"), ("angle_deg", "angle_deg"), ("length_mm", "length_mm"))
