@@ -258,11 +258,21 @@ class ClosedLoop:
             return t, "; ".join(notes)
         return self._repair(scene, placed)
 
-    def _repair(self, scene: Scene, placed):
+    def relay_near_ray(self, scene: Scene, margin: float):
+        """The bridge built as planned stands, but a joint's hole lies within `margin` of a ray
+        and there is no spare block to cover it: the deck after that hole laid again where its
+        holes clear the rays by more (`_repair` with a margin). None when the bridge is not
+        this loop's layout. -> (placement or None, note)."""
+        if not self.decks or not all(self._placed(scene, k) for k in self.piers + self.decks):
+            return None, ""
+        return self._repair(scene, [self._placed(scene, k) for k in range(len(self.plan))], margin)
+
+    def _repair(self, scene: Scene, placed, margin: float = 0.0):
         """Everything is placed, yet a ray may fall into a joint's hole (blocks settle and
-        creep by millimetres after their release): lay the deck after that hole again, between
-        its neighbours as they stand, where both its holes clear the rays - if nothing rests
-        on it and it has tries left. -> (placement or None, note)."""
+        creep by millimetres after their release), or come within `margin` of it: lay the deck
+        after that hole again, between its neighbours as they stand, where both its holes clear
+        the rays by more - if nothing rests on it and it has tries left. -> (placement or None,
+        note)."""
         decks, rays = self.decks, self.rays
         pier_y = lambda j: scene.blocks[self.plan[j].index].pos[1]
         for n in range(1, len(decks)):
@@ -270,7 +280,7 @@ class ClosedLoop:
             prev_end, start = self._span(scene, decks[n - 1])[1], self._span(scene, k)[0]
             nxt = self._span(scene, decks[n + 1])[0] if n + 1 < len(decks) else None
             now = _ray_clearance(prev_end, start, rays)     # -1 when a ray is in it: any clear spot beats it
-            if now >= 0:                                     # this deck's joint is clear
+            if now >= max(margin, 0.0) and now >= 0:         # this deck's joint is clear (by the margin)
                 continue
             p, ln = self.plan[k], self.lengths[self.plan[k].index]
             if self.attempts[k] >= MAX_ATTEMPTS or any(     # no tries left, or covered (the ray hits the cover)
@@ -291,8 +301,9 @@ class ClosedLoop:
             self.attempts[k] += 1
             t = Placement(p.index, best[1], p.z, p.theta)
             self.issued[k] = t
-            return t, (f"deck block {scene.blocks[p.index].id} laid again: a ray of the success test falls "
-                       f"into its joint; y {scene.blocks[p.index].pos[1]:.3f} -> {t.y:.3f} m")
+            why = "falls into its joint" if now < 0 else f"passes {now * 1000:.1f} mm from its joint's hole"
+            return t, (f"deck block {scene.blocks[p.index].id} laid again: a ray of the success test {why}; "
+                       f"y {scene.blocks[p.index].pos[1]:.3f} -> {t.y:.3f} m")
         return None, ""
 
     def _target(self, scene: Scene, k: int) -> Placement:

@@ -30,6 +30,26 @@ class DesignerService:
     def _log(self, level: str, text: str):
         self.bus.publish("log", LogMsg(level=level, text=text, source="designer"))
 
+    def _cover(self, scene, step: int, refused_ids) -> Instruction:
+        """A spare block across the hole near a ray; with none long enough, the deck after the
+        hole laid again where its holes clear the rays by more (the scripted layout's, when the
+        bridge is that layout); neither: the no-op (the verdict stands as scanned)."""
+        import copy
+
+        from cell.designer.scripted import cover_for
+        from cell.runtime.controller import COVER_MARGIN
+        refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
+        p = cover_for(scene, scene.meta["cover"][0], refused)
+        if p is not None:
+            return instruction_of(p, scene, step, "cover")
+        loop = self._loop if self.scripted else getattr(self.search, "_loop", None)
+        if loop is not None:
+            p, note = copy.deepcopy(loop).relay_near_ray(scene, COVER_MARGIN)
+            if p is not None and p.index not in refused:
+                self._log("info", f"re-design at step {step}: {note}")
+                return instruction_of(p, scene, step, "re-lay")
+        return instruction_of(None, scene, step, "cover", final=True)
+
     def design(self, msg: SceneMsg) -> Instruction:
         scene = msg.to_scene()
         if msg.source == "perception":      # refuse to design from a scene we are unsure of
@@ -38,10 +58,7 @@ class DesignerService:
         step = int(scene.meta.get("step", 0))
         refused_ids = set(scene.meta.get("refused", ()))
         if scene.meta.get("cover"):       # a standing bridge with a hole near a ray: a spare over it
-            from cell.designer.scripted import cover_for
-            refused = {i for i, b in enumerate(scene.blocks) if b.id in refused_ids}
-            return instruction_of(cover_for(scene, scene.meta["cover"][0], refused), scene, step, "cover",
-                                  final=True)
+            return self._cover(scene, step, refused_ids)
         if self.scripted:
             from cell.designer.scripted import ClosedLoop
             if step == 0 or self._loop is None:

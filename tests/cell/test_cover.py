@@ -116,3 +116,14 @@ def test_a_build_covers_a_hole_its_estimate_puts_near_a_ray_then_verifies():
     shifted, _ = _build(shift)
     assert shifted.verified and shifted.covers >= 1
     assert shifted.moves == plain.moves + shifted.covers
+
+
+def test_with_nothing_to_cover_it_and_no_better_deck_pose_the_scanned_verdict_stands():
+    global TASK
+    saved, TASK = TASK, ([0.2, 0.25, 0.25], 0.41)       # a pier and two decks: nothing left over;
+    try:                                                 # the hole is the narrowest, 1.5 mm from a ray
+        rep, _ = _build(0.0005)
+        assert rep.verified and rep.covers == 0 and rep.moves == 3
+        assert holes_near_rays(rep.final_scene)           # it was judged near a ray, and left
+    finally:
+        TASK = saved

@@ -249,3 +249,26 @@ def test_the_expert_names_the_first_planned_block_not_in_place_from_any_state(sc
         put(scene, p)
     assert ex.label(scene) is None           # nothing left to do
     assert len(ex.loops) == 1                # one layout per task, whatever the blocks' poses
+
+
+def test_a_joint_hole_near_a_ray_with_no_cover_left_has_its_deck_laid_again(scene):
+    loop = ClosedLoop(scene)
+    rays = skyline_ray_ys(*scene.faces)
+    for k in loop.piers + loop.decks:
+        put(scene, loop.plan[k])
+    first, second = loop.decks[0], loop.decks[1]
+    end = loop.plan[first].y + LENGTHS[loop.plan[first].index] / 2
+    start = loop.plan[second].y - LENGTHS[loop.plan[second].index] / 2
+    clear = scripted._ray_clearance(end, start, rays)
+    assert clear >= 0.0025 and loop.relay_near_ray(scene, 0.0025) == (None, "")     # clear: left alone
+    # the second deck settled so that its joint's hole comes 1 mm from the ray past it
+    ray = rays[np.searchsorted(rays, start)]
+    put(scene, loop.plan[second], dy=ray - 0.001 - start)
+    near = scripted._ray_clearance(end, scene.blocks[loop.plan[second].index].pos[1]
+                                   - LENGTHS[loop.plan[second].index] / 2, rays)
+    assert 0 <= near < 0.0025
+    p, note = loop.relay_near_ray(scene, 0.0025)
+    assert p is not None and p.index == loop.plan[second].index and "laid again" in note
+    new = scripted._ray_clearance(end, p.y - LENGTHS[p.index] / 2, rays)
+    assert new > near
+    assert loop.relay_near_ray(scene, 0.0) == (None, "")     # no margin: a hole that clears is clear
