@@ -354,6 +354,18 @@ def markdown(out) -> str:
         lines += ["", f"Solved by at least one designer: {sum(anyrow)}/{out['episodes']} tasks; of those, "
                   + "; ".join(f"{k}: {sum(a and b for a, b in zip(v, anyrow))}/{sum(anyrow)}" for k, v in full.items())
                   + "."]
+    base = next((v for k, v in full.items() if k.startswith("open loop (a)")), None)
+    if base is not None:        # each row against the open loop, task by task (exact McNemar)
+        from cell.bench.paired import mcnemar_p
+        parts = []
+        for k, v in full.items():
+            if v is base:
+                continue
+            only_row = sum(b and not a for a, b in zip(base, v))
+            only_open = sum(a and not b for a, b in zip(base, v))
+            parts.append(f"{k}: +{only_row} / -{only_open}, p = {mcnemar_p(only_row, only_open):.3g}")
+        lines += ["", "Paired against the open loop (tasks only this row built / only the open loop built, "
+                  "McNemar): " + "; ".join(parts) + "."]
     bad = sum(r["predicted_mismatch"] for r in out["rows"])
     lines += ["", f"Simulated outcome vs the independent twin: {bad} mismatches over "
               f"{sum(r['episodes'] for r in out['rows'])} designs."]
