@@ -9,7 +9,7 @@ blocks and faulted; the continued build names the first, never moves a block pla
 fault, and ends with a bridge that the emulator's truth and the cell's verdict both call standing.
 
     python -m cell.bench.continue_after_fault [--seed 1 | --blocks L,L,... --gap G]
-        [--fault C31@0.5/release2] [--host 127.0.0.1] [--out DIR] [--json]
+        [--fault C31@0.5/release2] [--host 127.0.0.1] [--speed F] [--out DIR] [--json]
 """
 from __future__ import annotations
 
@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gap", type=float)
     ap.add_argument("--fault", default="C31@0.5/release2", help="the emulator's fault (cell emulate's --fault)")
     ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--speed", type=float, default=None, help="the arm's speed (default: the config's)")
     ap.add_argument("--out", default=str(ROOT / "out" / "continue-after-fault"), help="folder for the recordings")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -56,7 +57,8 @@ def main(argv=None) -> int:
         line = emu.stderr.readline()
         if "wrist camera" not in line:
             raise RuntimeError(f"the emulator did not start: {line.strip()}")
-        build = ("build", "--arm", "xarm", "--ip", a.host, "--camera", "emulator", "--yes")
+        build = ("build", "--arm", "xarm", "--ip", a.host, "--camera", "emulator", "--yes",
+                 *(("--speed", a.speed) if a.speed else ()))
         rc, out, err = _cell(*build, *task, "--out", first)
         row.update(first_exit=rc, first_said=(err.strip().splitlines() or [""])[-1])
         rc, out, err = _cell("arm", "clear", "--ip", a.host, "--yes")

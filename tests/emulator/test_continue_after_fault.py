@@ -13,7 +13,7 @@ def test_a_build_continued_after_an_injected_fault_finishes_without_moving_the_p
     from cell.emulator.server import free_loopback
     bench = bench_script("continue_after_fault")
     rc = bench.main(["--blocks", "0.2,0.3,0.3", "--gap", "0.42", "--fault", "C31@0.5/release1",
-                     "--host", free_loopback(), "--out", str(tmp_path), "--json"])
+                     "--host", free_loopback(), "--speed", "1", "--out", str(tmp_path), "--json"])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert row["first_exit"] == 3 and row["clear_exit"] == 0, row
     assert row["placed_before"], row                       # the fault came after a placement
