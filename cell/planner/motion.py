@@ -313,7 +313,8 @@ class CollisionChecker:
 
 @dataclass(frozen=True)
 class PlannerSettings:
-    """How hard to look for a path. `time_limit` per RRT-Connect attempt (None: none);
+    """How hard to look for a path. `time_limit` per RRT-Connect attempt, CPU seconds of the
+    planning thread (None: none);
     `iterations` caps an attempt's iterations (None: none); `resolution` is the largest joint
     step (rad) between collision checks along a motion."""
     name: str = "ours"
@@ -419,8 +420,11 @@ class MotionPlanner:
         return self._shortcut(q)
 
     def _termination(self):
+        # the limit is the planning thread's CPU time: a host loaded by other work stretches the
+        # wall time of a search, not the search itself (an emulated real path next to a bench
+        # ran out of 3 wall-clock seconds on a move that plans in one)
         ob, st = self.ob, self.settings
-        deadline = None if st.time_limit is None else time.perf_counter() + st.time_limit
+        deadline = None if st.time_limit is None else time.thread_time() + st.time_limit
         cap = st.iterations
         count = [0]
 
@@ -428,7 +432,7 @@ class MotionPlanner:
             count[0] += 1
             if cap is not None and count[0] > cap:
                 return True
-            return deadline is not None and time.perf_counter() > deadline
+            return deadline is not None and time.thread_time() > deadline
         return ob.PlannerTerminationCondition(stop)
 
     def _shortcut(self, q: np.ndarray) -> np.ndarray:

@@ -100,7 +100,7 @@ class PickPlacePlanner:
         self.settings = settings
         self.rate = rate
         self.seed = seed
-        self.max_time = max_time               # over all grasp candidates
+        self.max_time = max_time               # over all grasp candidates: CPU s of the planning thread
         # grasp offsets along the long axis [m]: (0,) is the reference's centre grasp; more
         # (tried after the centre) widen the reach for decks at the cliffs
         self.grasp_offsets = tuple(grasp_offsets)
@@ -111,7 +111,7 @@ class PickPlacePlanner:
 
     # -- the entry point -------------------------------------------------------------------
     def plan(self, scene: Scene, instruction, q_start=None) -> PlanResult:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
         c0 = self.checker.checks
         stats = dict(candidates=0, rejected=[], settings=self.settings.name)
         try:
@@ -153,7 +153,7 @@ class PickPlacePlanner:
         grasps = _expand(grasps)
         for g in grasps:
             for option in self._place_options(ins, g, stats):
-                if time.perf_counter() - t0 > self.max_time:
+                if time.thread_time() - cpu0 > self.max_time:
                     break
                 stats["candidates"] += 1
                 try:
@@ -165,7 +165,7 @@ class PickPlacePlanner:
                     rejected.append((g.name, f.failure.value, f"{f.phase}: {f.detail}"))
                     if not best_tried or PHASES.index(f.phase) > PHASES.index(best.phase):
                         best, best_tried = f, True   # the first candidate to get furthest
-            if result is not None or time.perf_counter() - t0 > self.max_time:
+            if result is not None or time.thread_time() - cpu0 > self.max_time:
                 break
         self.checker.sync(scene)      # leave the planning world as the scene says
         stats["time"] = time.perf_counter() - t0
