@@ -310,6 +310,8 @@ def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blo
             continue
         fused[m] = fuse(good)
         fused[m].ambiguous_views = len(by_marker[m]) - len(good)
+    if prior is not None:
+        kept.update(_keep_poorly_seen(fused, prior, depths, cfg))
     if missing or ambiguous:
         parts = [f"{cfg.describe(m)} not seen in any view" for m in missing]
         parts += [f"{cfg.describe(m)} pose ambiguous or unreliable in all {len(by_marker[m])} views"
@@ -435,6 +437,24 @@ def _box_entry(depth, T_table_cam, K: Intrinsics, pos, quat, half) -> tuple:
     t_far = np.nanmin(np.maximum(t1, t2), axis=1)
     hit = (t_far >= np.maximum(t_near, 0.0)) & np.isfinite(t_near)
     return np.maximum(t_near[hit], 0.0), d[ok][hit]
+
+
+def _keep_poorly_seen(fused: dict, prior: Scene, depths, cfg: PerceptionConfig) -> dict:
+    """{marker: kept} for blocks whose marker every view saw too poorly to design from (one
+    view's reprojection error alone puts it below DEFAULT_THRESHOLD) but whose depth agrees with
+    the pose the cell expects: such a detection says less than the depth does, so the block is
+    treated as hidden (a pier seen at the edge of a partial view, its corners a pixel or two off)."""
+    poor = [m for m, f in fused.items() if cfg.role(m) and cfg.role(m)[0] == "block"
+            and math.exp(-(f.reproj_px / 2.0) ** 2) * (1 - 0.15 ** f.views) < DEFAULT_THRESHOLD]
+    if not poor:
+        return {}
+    kept, _ = _keep_hidden(poor, prior, depths, cfg)      # depth disagrees: the detection stands
+    out = {}
+    for m, (thing, c, why) in kept.items():
+        why = why.replace("marker hidden; ", "").replace("marker not in view: ", "")
+        out[m] = (thing, c, f"seen too poorly (reprojection {fused[m].reproj_px:.2f} px); {why}")
+        del fused[m]
+    return out
 
 
 def _keep_hidden(missing, prior: Scene, depths, cfg: PerceptionConfig) -> tuple:

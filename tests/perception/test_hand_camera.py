@@ -119,3 +119,34 @@ def test_an_unreachable_viewpoint_is_refused_at_planning_time_by_name(cell):
     r = plan_view(planner, scene, far, MOUNT, name="a view behind the arm")
     assert not r.ok and r.phase == "view" and "a view behind the arm" in r.detail
     assert np.allclose(inv(inv(MOUNT)), MOUNT)
+
+
+def test_a_marker_seen_too_poorly_to_design_from_is_kept_where_depth_agrees(cell, monkeypatch):
+    """A block whose marker one view sees with its corners 2.2 px off (confidence below the
+    threshold from that alone) keeps its expected pose where depth agrees, as a hidden one does;
+    expected 12 cm off, the poor detection stands (and its confidence says so)."""
+    import dataclasses
+
+    import cell.perception.blocks as blocks
+    scene, world, cam, planner = cell
+    world.set_arm(planner.robot.home_q())              # however the tests before left it
+    truth = world.read_scene()
+    first = scan_detailed(_shots(world, cam, planner, truth, table_views()), PerceptionConfig(median_frames=1)).scene
+    b = truth.blocks[2]
+    real = blocks.observe
+
+    def blurred(frame, detector, cfg):
+        return [dataclasses.replace(o, reproj_px=2.2) if o.marker_id == b.marker_id else o
+                for o in real(frame, detector, cfg)]
+    monkeypatch.setattr(blocks, "observe", blurred)
+    shots = _shots(world, cam, planner, truth, [block_view(b.pos[1])])
+    res = scan_detailed(shots, PerceptionConfig(median_frames=1), prior=first).scene
+    kept = res.meta["blocks"][str(b.id)]
+    assert "seen too poorly (reprojection 2.20 px)" in kept["kept"] and "depth agrees" in kept["kept"]
+    assert res.meta["confidence"][str(b.id)] >= blocks.DEFAULT_THRESHOLD
+    wrong = type(first).from_dict(first.to_dict())
+    moved = next(x for x in wrong.blocks if x.id == b.id)
+    moved.pos = (moved.pos[0] + 0.12, moved.pos[1], moved.pos[2])
+    res = scan_detailed(shots, PerceptionConfig(median_frames=1), prior=wrong).scene
+    assert "kept" not in res.meta["blocks"][str(b.id)]
+    assert res.meta["confidence"][str(b.id)] < blocks.DEFAULT_THRESHOLD
