@@ -68,9 +68,11 @@ START_TOL = 0.02             # rad: a trajectory must start this close to the ar
 TRACK_TOL = 0.035
 # m: no joint frame or the TCP further than this from where the nearest recent sample puts it.
 # The planner keeps every link but the fingers this far from everything (planner/motion.py
-# LINK_PAD), so an arm inside this bound never touches what the plan cleared: 5 mm, about twice
-# the worst off-sweep distance `python -m cell.bench.tracking` measured on the emulated arm
-# (2.6 mm at full speed; measure a real one with --ip before relying on it).
+# LINK_PAD), so an arm inside this bound never touches what the plan cleared; one beyond it is
+# stopped. 3 mm: the worst off-sweep distance `python -m cell.bench.tracking` measured on the
+# emulated arm is 1.1 mm at speed 0.3 (the default) and 2.6 mm at full speed, where the bound
+# leaves little room (measure a real arm with --ip before relying on it). 5 mm of padding left
+# the design search without plannable moves on 2 of 3 emulated tasks.
 CART_TRACK_TOL = LINK_PAD
 SETTLE_TOL = 0.002           # rad: the end of a trajectory is reached (blocks are released right after)
 SETTLE_MAX = 0.01            # rad: still this far after SETTLE_TIMEOUT: TRACKING

@@ -37,7 +37,7 @@ ARM_REACH = float(np.hypot(DH[2, 1] + DH[4, 1], DH[2, 0] + DH[3, 0]))
 # number), so an arm that strays no further from its planned sweep than the driver allows
 # touches nothing the plan cleared. The fingers close on the block they grasp and the held block
 # has its own tolerances (motion.py). The twin's arm follows its plan in simulation: no pad.
-LINK_PAD = 0.005
+LINK_PAD = 0.003
 IK_POS_TOL = 2e-3
 IK_ANG_TOL = math.radians(2.0)
 
