@@ -54,7 +54,9 @@ class Stage(str, enum.Enum):
     FAILED = "failed"
 
 
-TIMEOUTS = {Stage.SCAN: 20.0, Stage.DESIGN: 30.0, Stage.PLAN: 60.0, Stage.EXECUTE: 120.0}
+# the design search's own budget is 30 s of proposals per bridge, then it finishes its best branch
+# and the planner checks what it keeps: the stage waits for that with room to spare
+TIMEOUTS = {Stage.SCAN: 20.0, Stage.DESIGN: 120.0, Stage.PLAN: 60.0, Stage.EXECUTE: 120.0}
 EXECUTE_FACTOR, EXECUTE_MARGIN = 1.5, 30.0   # the execute budget: duration / speed x 1.5 + 30 s
 PRE_MOTION = 600.0     # s from rpc/execute to the arm's first state: the gate's checks, the operator's prompt
 MOVING_GAP = 10.0      # s: arm states this recent mean the arm still moves (speed unknown: the budget waits)
