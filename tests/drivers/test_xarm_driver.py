@@ -265,7 +265,8 @@ def test_pick_and_place_through_the_real_sdk_with_the_twin_following(emulator):
     cfg.fence.min, cfg.fence.max = [0.0, -0.5, -0.05], [2.0, 1.7, 1.5]   # a bare PickPlacePlanner has no
     # fence (MotionPlanner sets the config's): its RRT home path can leave the default one
     scene = make_scene([0.2, 0.2, 0.2], gap=0.6)
-    planner = PickPlacePlanner(seed=0)
+    from cell.planner.robot import LINK_PAD
+    planner = PickPlacePlanner(seed=0, link_pad=LINK_PAD)     # a real arm's plan: the gate checks it padded
     home = planner.robot.home_q()
     emu = emulator(scene=scene, home=home)
     twin = TwinArm(scene=scene, home=home)
