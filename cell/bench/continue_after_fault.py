@@ -24,6 +24,10 @@ from pathlib import Path
 from cell.core.paths import ROOT
 
 
+class _Stop(Exception):
+    pass
+
+
 def _cell(*args, timeout=3600):
     p = subprocess.run([sys.executable, "-m", "cell.cli", *map(str, args)], cwd=ROOT, capture_output=True,
                        text=True, timeout=timeout)
@@ -32,6 +36,7 @@ def _cell(*args, timeout=3600):
 
 def main(argv=None) -> int:
     from cell.bench.emulated_builds import _check
+    from cell.core.errors import UsageError
     from cell.core.messages import Instruction
     from cell.runtime.continuation import read_continuation
     from cell.runtime.replay import read_recording
@@ -63,12 +68,18 @@ def main(argv=None) -> int:
         row.update(first_exit=rc, first_said=(err.strip().splitlines() or [""])[-1])
         rc, out, err = _cell("arm", "clear", "--ip", a.host, "--yes")
         row.update(clear_exit=rc)
-        c = read_continuation(str(first))
+        try:
+            c = read_continuation(str(first))
+        except UsageError as e:               # the first build stopped before anything to continue
+            row.update(continuation=str(e), first_err=err.strip().splitlines()[-3:])
+            raise _Stop() from None
         row.update(placed_before=sorted(c.placed), pending=None if c.pending is None else c.pending.block_id,
                    pending_begun=c.executed)
         rc, out, err = _cell(*build, "--continue", first, "--out", second)
         row.update(continued_exit=rc, continued_said=next((ln for ln in out.splitlines() if "bridge" in ln), "")
                    or (err.strip().splitlines() or [""])[-1])
+    except _Stop:
+        pass
     finally:
         emu.terminate()
         emu.wait(timeout=30)
