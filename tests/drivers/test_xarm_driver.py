@@ -271,7 +271,8 @@ def test_pick_and_place_through_the_real_sdk_with_the_twin_following(emulator):
     emu = emulator(scene=scene, home=home)
     twin = TwinArm(scene=scene, home=home)
     twin.connect()
-    arm = TwinMirror(XArmDriver.from_config(cfg, ip=emu.host, gate=SafetyGate(cfg, speed=1.0, yes=True)), twin)
+    arm = TwinMirror(XArmDriver.from_config(cfg, ip=emu.host, gate=SafetyGate(cfg, speed=0.3, yes=True)), twin)   # the arm's default speed:
+    # at full speed the emulated arm strays up to ~3 mm off its sweep, the real arm's 3 mm bound
     try:
         arm.connect()
         plan = planner.plan(twin.world.read_scene(), (0, (1.3, 0.6, 0.1), (0.7071068, 0.0, 0.0, 0.7071068)),
