@@ -788,18 +788,19 @@ class XArmDriver(Arm):
         window = traj.q[max(0, k - 15): k + 1]
         err = float(np.min(np.max(np.abs(window - np.asarray(q)), axis=1)))
         self._track_errs.append(err)
+        at = f"t={traj.t[k]:.2f} s"
         if err > TRACK_TOL:
-            self._halt()
-            self.error, self.error_detail = ErrorCode.TRACKING, f"{err:.3f} rad off at t={traj.t[k]:.2f} s"
-            raise XArmError(ErrorCode.TRACKING, f"the arm is {err:.3f} rad off the trajectory at "
-                            f"t={traj.t[k]:.2f} s; stopped")
+            self._stop_tracking(f"{err:.3f} rad off", f"the arm is {err:.3f} rad off the trajectory at {at}", at)
         cart = cartesian_deviation(q, window)
         self._track_cart.append(cart)
         if cart > CART_TRACK_TOL:
-            self._halt()
-            self.error, self.error_detail = ErrorCode.TRACKING, f"{cart * 1000:.1f} mm off at t={traj.t[k]:.2f} s"
-            raise XArmError(ErrorCode.TRACKING, f"the arm is {cart * 1000:.1f} mm off its planned sweep at "
-                            f"t={traj.t[k]:.2f} s (the planner's clearance is {LINK_PAD * 1000:.0f} mm); stopped")
+            self._stop_tracking(f"{cart * 1000:.1f} mm off", f"the arm is {cart * 1000:.1f} mm off its planned sweep "
+                                f"at {at} (the planner's clearance is {LINK_PAD * 1000:.0f} mm)", at)
+
+    def _stop_tracking(self, short: str, said: str, at: str):
+        self._halt()
+        self.error, self.error_detail = ErrorCode.TRACKING, f"{short} at {at}"
+        raise XArmError(ErrorCode.TRACKING, f"{said}; stopped")
 
     def _settle(self, traj: Trajectory):
         goal = traj.q[-1]

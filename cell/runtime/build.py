@@ -39,10 +39,10 @@ class BuildResult:
         out = (f"{head}: {r.steps} design steps, {r.moves} moves, {r.plan_failures} failed plans, "
                f"{r.elapsed:.1f} s")
         if r.sources:
+            import collections
+
             from cell.runtime.replay import designer_of
-            counts = {}
-            for s in r.sources:
-                counts[designer_of(s)] = counts.get(designer_of(s), 0) + 1
+            counts = collections.Counter(designer_of(s) for s in r.sources)
             out += " (moves by designer: " + ", ".join(f"{d} {n}" for d, n in counts.items()) + ")"
         if self.recording:
             out += f"\nrecording: {self.recording}"

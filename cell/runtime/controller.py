@@ -111,11 +111,12 @@ def holes_near_rays(scene: Scene, margin: float = COVER_MARGIN) -> list:
 
 
 def _judge(scene: Scene, margin: float | None = None):
+    """(verdict, holes near rays: only for a bridge that stands, with a margin) from one world."""
     from cell.sim_twin.world import FAST, World
     w = World(scene, FAST, full=False)
     try:
         heights, counts = w.skyline()
-        holes = w.holes_near_rays(margin) if margin else []
+        holes = w.holes_near_rays(margin) if margin and counts.all() else []
     finally:
         w.close()
     return Verdict(success=bool(counts.all()), skyline=[round(float(h), 4) for h in heights]), holes
@@ -308,14 +309,12 @@ class Controller:
                 scene.meta["refused"] = list(refused)
                 self.bus.publish(SCENE, SceneMsg.of(scene, stage="scan", source=scan.source))
                 rep.stages.append((Stage.SCAN.value, step, time.monotonic() - ts))
-                verdict = verify(scene)
-                holes = []
-                if verdict.success and self.scanner is not None and rep.covers < COVER_TRIES:
-                    holes = holes_near_rays(scene)
+                margin = COVER_MARGIN if self.scanner is not None and rep.covers < COVER_TRIES else None
+                verdict, holes = _judge(scene, margin)
                 if verdict.success and not holes and self.scanner is not None and self._partial(scene):
                     # standing in a partial scan: judged on the whole table, seen again
                     scene, verdict = self._scan_whole(step, scene, refused, rep)
-                    holes = holes_near_rays(scene) if verdict.success and rep.covers < COVER_TRIES else []
+                    holes = holes_near_rays(scene) if verdict.success and margin else []
                 verdict.step = step
                 self.bus.publish(VERDICT, verdict)
                 rep.final_scene, rep.final_verdict = scene, verdict
