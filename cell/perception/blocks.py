@@ -209,9 +209,9 @@ def confidence(f: Fused, fp: Footprint | None, fp_ok: bool, length_known: bool =
         c *= 0.5
         reasons.append("no depth on the marker")
     if length_known and (fp is None or fp.truncated or not fp_ok):
-        # later scans: the length is the first scan's, the pose the marker's; a footprint that
+        # later scans: the length is the earlier scans' mean, the pose the marker's; a footprint that
         # runs out of view or merges with a block laid against this one says nothing against it
-        reasons.append("length as first measured")
+        reasons.append("length as measured before")
     elif fp.truncated:
         c *= 0.4
         reasons.append("footprint runs out of view (length is a lower bound)")
@@ -329,6 +329,10 @@ def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blo
 
     blocks, conf, details, no_fp = [], {}, {}, []
     known = {b.marker_id: b.length for b in prior.blocks} if prior is not None else {}
+    # a block's length does not change: each clean footprint joins the mean of the ones before
+    # (the height map's cells quantise a single reading to about a millimetre)
+    seen_n = {int(k): int(v) for k, v in (prior.meta.get("length_n", {}) if prior is not None else {}).items()}
+    length_n = {m: seen_n.get(m, 1) for m in known}
     for m in blocks_exp:
         i = cfg.role(m)[1]
         if m in kept:
@@ -365,7 +369,13 @@ def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blo
             R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
             centre[:2] = 0.5 * (centre[:2] + np.asarray(fp.centre))
         c, reasons = confidence(f, fp, fp_ok, length_known=m in known)
-        length = known[m] if m in known and (fp.truncated or not fp_ok) else fp.length
+        if m not in known:
+            length, length_n[m] = fp.length, 1
+        elif fp.truncated or not fp_ok:
+            length = known[m]
+        else:
+            n = length_n[m]
+            length, length_n[m] = (known[m] * n + fp.length) / (n + 1), n + 1
         c = _agrees_with_prior(c, reasons, prior, m, centre, R)
         blocks.append(Block(i, float(length), tuple(float(x) for x in centre), matrix_to_quat(R), m))
         conf[str(i)] = round(c, 3)
@@ -380,6 +390,7 @@ def _build(by_marker: dict, hmap: HeightMap, cfg: PerceptionConfig, expected_blo
                                         "cannot be measured" for m in no_fp), missing=no_fp)
     unknown = sorted(m for m in by_marker if m not in needed)
     meta = {"confidence": conf, "blocks": details, "unused_markers": unknown,
+            "length_n": {str(m): n for m, n in sorted(length_n.items())},
             "cliffs": {str(c.id): ({"marker_id": c.marker_id, "kept": kept[c.marker_id][2]} if c.marker_id in kept else
                                    {"marker_id": c.marker_id, "views": fused[c.marker_id].views,
                                     "reproj_px": round(fused[c.marker_id].reproj_px, 3)}) for c in cliffs}}

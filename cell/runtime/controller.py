@@ -97,7 +97,7 @@ def _error_summary(report: dict | None) -> dict | None:
         return None
     errs = [b for b in report.get("blocks", []) if "centre_mm" in b]
     return {"missing": len(report.get("missing", [])),
-            **{k: [round(b[k], 4) for b in errs] for k in ("centre_mm", "angle_deg", "length_mm")}}
+            **{k: [round(b[k], 4) for b in errs] for k in ("centre_mm", "angle_deg", "length_mm", "length_signed_mm")}}
 
 
 def verify(scene: Scene) -> Verdict:

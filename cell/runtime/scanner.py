@@ -5,9 +5,10 @@ captures, and perception turns the frames into the scene the cell designs from a
 The first scan covers the whole table (four viewpoints), and so does the scan a verdict is
 judged on: a bridge that stands in a partial scan is scanned whole before the cell says so (a
 placement may push a block out of the partial view's sight). After a placement one viewpoint
-looks at the placed block and its neighbours; blocks whose markers it cannot see keep the pose the cell
-expects of them (the last estimate, with the executed placement applied) where depth agrees
-(perception/blocks.py), and a disagreement or a block below the confidence threshold is looked
+looks at the placed block and its neighbours, and a second one at the bridge's blocks out of
+its sight (a block laid against a deck can push them along it); blocks whose markers it cannot
+see keep the pose the cell expects of them (the last estimate, with the executed placement
+applied) where depth agrees (perception/blocks.py), and a disagreement or a block below the confidence threshold is looked
 at again from the nearest table viewpoint before the scan gives up, naming the block. After a
 step that moved nothing the scene is as last scanned, and no motion is spent on it.
 """
@@ -79,6 +80,10 @@ class Scanner:
                 extra = self._nearest_table_view(e, prior, focus_y)
             shots.append(self._shoot(step, len(shots), *extra, prior))
             scene = self._estimate(shots, prior)
+        far = self._unseen_on_bridge(scene) if focus_y is not None else []
+        if far:                                      # a placement can push blocks out of this view's sight
+            shots.append(self._shoot(step, len(shots), *block_view(float(np.mean([b.pos[1] for b in far]))), prior))
+            scene = self._estimate(shots, prior)
         low = self._low(scene)
         if low:
             extra = self._table_view_near(scene, low[0], focus_y)
@@ -135,6 +140,14 @@ class Scanner:
         finally:
             for s, _ in sources:
                 s.close()
+
+    @staticmethod
+    def _unseen_on_bridge(scene: Scene) -> list:
+        """Blocks on the bridge no view of this scan looked at (kept as last scanned): a block laid
+        against a deck can shift its neighbours along it, out of the view at the placed block."""
+        blocks = scene.meta.get("blocks", {})
+        return [b for b in scene.blocks if abs(b.pos[0] - CLIFF_X) < 0.1
+                and str(blocks.get(str(b.id), {}).get("kept", "")).startswith("marker not in view")]
 
     def _low(self, scene: Scene) -> list:
         conf = scene.meta.get("confidence", {})

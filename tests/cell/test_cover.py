@@ -127,3 +127,36 @@ def test_with_nothing_to_cover_it_and_no_better_deck_pose_the_scanned_verdict_st
         assert holes_near_rays(rep.final_scene)           # it was judged near a ray, and left
     finally:
         TASK = saved
+
+
+def test_a_later_scan_looks_again_at_bridge_blocks_out_of_its_view(monkeypatch):
+    """A scan after a placement whose view misses a block on the bridge (kept as last scanned)
+    takes one more view centred on it; blocks still in their slots need none."""
+    import numpy as np
+
+    from cell.core.messages import CaptureRequest
+    from cell.runtime.scanner import Scanner
+
+    class Captured:
+        joints, truth = [0.0] * 7, None
+
+    scene = make_scene(*TASK)
+    far = scene.blocks[1]
+    far.pos = (CLIFF_X, 0.85, far.pos[2])
+    shots, estimates = [], []
+
+    def estimate(shots_now, prior):
+        s = Scene.from_dict(scene.to_dict())
+        out_of_view = len(shots_now) == 1
+        s.meta = {"confidence": {str(b.id): 1.0 for b in s.blocks},
+                  "blocks": {str(b.id): ({"kept": "marker not in view: as last scanned"}
+                                         if out_of_view and b.id in (far.id, 2) else {}) for b in s.blocks}}
+        estimates.append(len(shots_now))
+        return s
+
+    sc = Scanner(lambda suffix, msg: Captured() if isinstance(msg, CaptureRequest) else None, np.eye(4))
+    monkeypatch.setattr(sc, "_shoot", lambda step, k, name, T, prior: shots.append((name, T)) or (name, None, T, 0.0))
+    monkeypatch.setattr(sc, "_estimate", estimate)
+    sc.scan(1, prior=scene, focus_y=0.40)
+    assert [n for n, _ in shots] == ["view at y 0.40", "view at y 0.85"]   # block 2 is in its slot
+    assert estimates == [1, 2]

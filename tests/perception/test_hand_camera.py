@@ -150,3 +150,21 @@ def test_a_marker_seen_too_poorly_to_design_from_is_kept_where_depth_agrees(cell
     res = scan_detailed(shots, PerceptionConfig(median_frames=1), prior=wrong).scene
     assert "kept" not in res.meta["blocks"][str(b.id)]
     assert res.meta["confidence"][str(b.id)] < blocks.DEFAULT_THRESHOLD
+
+
+def test_a_blocks_length_is_the_mean_of_its_clean_footprints_over_scans(cell):
+    """A block's length does not change: a later scan that measures its footprint cleanly joins
+    the reading to the earlier ones' mean (the height map quantises one reading to ~1 mm)."""
+    scene, world, cam, planner = cell
+    truth = world.read_scene()
+    cfg = PerceptionConfig(median_frames=1)
+    first = scan_detailed(_shots(world, cam, planner, truth, table_views()), cfg).scene
+    again = _shots(world, cam, planner, truth, table_views()[1:3])
+    joined = scan_detailed(again, cfg, prior=first).scene
+    b = truth.blocks[2]
+    one, both = (next(x for x in s.blocks if x.id == b.id) for s in (first, joined))
+    fp = joined.meta["blocks"][str(b.id)]["footprint"]
+    assert fp["agrees"] and not fp["truncated"]
+    assert first.meta["length_n"][str(b.marker_id)] == 1
+    assert joined.meta["length_n"][str(b.marker_id)] == 2
+    assert both.length == pytest.approx((one.length + fp["length"]) / 2, abs=1e-4)   # the detail is rounded
