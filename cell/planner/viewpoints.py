@@ -81,20 +81,25 @@ def _free_ik(planner: PickPlacePlanner, T_flange, q0, name: str, tries: int = 8,
     from other starts (a 7-joint arm has many). Of the first free ones, the one whose own links
     stay out of the camera's view (they would hide what it looks at), then the nearest to q0."""
     fail = None
-    found = []
+    found, hit = [], []
+
+    def free(q) -> bool:             # a colliding solution sends the IK on to its next start
+        why = planner.checker.collision(q)
+        if why is not None:
+            hit.append(why)
+        return why is None
+
     for k in range(tries):
         q = planner.robot.ik(T_flange, seeds=[q0] if k == 0 else [], restarts=16,
-                             rng=np.random.default_rng([planner.seed, k]))
-        if q is None:
-            fail = fail or _Fail("view", Failure.NO_IK, f"{name}: no IK")
-            continue
-        why = planner.checker.collision(q)
-        if why is None:
+                             rng=np.random.default_rng([planner.seed, k]), accept=free)
+        if q is not None:
             found.append(q)
             if len(found) >= 4:
                 break
+        elif hit:
+            fail = _Fail("view", Failure.GOAL_IN_COLLISION, f"{name}: {hit[-1]}")
         else:
-            fail = _Fail("view", Failure.GOAL_IN_COLLISION, f"{name}: {why}")
+            fail = fail or _Fail("view", Failure.NO_IK, f"{name}: no IK")
     if found:
         occl = (lambda q: round(arm_in_view(planner, q, T_flange_cam), 2)) if T_flange_cam is not None else (lambda q: 0)
         return min(found, key=lambda q: (occl(q), float(np.abs(np.asarray(q) - q0).max())))

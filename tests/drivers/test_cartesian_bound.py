@@ -47,9 +47,10 @@ def test_links_are_grown_by_the_pad_and_the_fingers_are_not(worlds):
     assert _aabb(padded, "left_finger") == pytest.approx(_aabb(true, "left_finger"), abs=1e-6)
 
 
-def _beside_the_palm(checker, robot, gap):
+def _beside_the_palm(checker, robot, gap, side=1):
     """A scene whose block 0 stands `gap` m beside the gripper's palm (true shapes) at home,
-    along the palm's narrow side (the fingers open along the other)."""
+    along the palm's narrow side (the fingers open along the other); side -1: the far side from
+    the camera's mount."""
     scene = make_scene([0.2, 0.2], gap=0.4)
     q = home_q()
     robot.set(q)
@@ -57,13 +58,13 @@ def _beside_the_palm(checker, robot, gap):
     axis = int(np.argmin((hi - lo)[:2]))
     centre = (lo + hi) / 2
     pos = centre.copy()
-    pos[axis] = hi[axis] + 0.03 + gap
+    pos[axis] = hi[axis] + 0.03 + gap if side > 0 else lo[axis] - 0.03 - gap
     scene.blocks[0].pos = tuple(pos)
     for _ in range(3):                 # the true distance, measured, set to `gap` along the axis
         checker.sync(scene)
         robot.set(q)
         d = min(c[8] for c in robot.p.getClosestPoints(robot.body, checker.w.blocks[0], 0.2))
-        pos[axis] += gap - d
+        pos[axis] += side * (gap - d)
         scene.blocks[0].pos = tuple(pos)
     checker.sync(scene)
     robot.set(q)
@@ -126,3 +127,27 @@ def test_an_arm_within_the_bound_goes_on():
     drv, traj, k = _driver_reading(np.array([0.002, 0, 0, 0, 0, 0, 0]))
     drv._track(traj, k)
     assert drv.api.states == [] and 0 < drv._track_cart[0] < CART_TRACK_TOL
+
+
+def test_the_gate_refuses_a_trajectory_that_only_the_padding_finds_in_collision(worlds):
+    """A motion into home with a block half the pad beside the palm there: no true shape touches
+    it at any sample (every other rule holds), the gate, which guards a real arm, refuses it by
+    its collision rule; the block at 1.5 pads passes."""
+    from cell.core.config import HandEyeConfig
+    from cell.core.xarm7 import mount_matrix
+    from cell.drivers.safety import SafetyGate
+    _, true = worlds
+    ck_true = CollisionChecker(true)
+    ck_true.mount_camera(mount_matrix(HandEyeConfig()))
+    near, q = _beside_the_palm(ck_true, true, LINK_PAD / 2, side=-1)
+    far, _ = _beside_the_palm(ck_true, true, 1.5 * LINK_PAD, side=-1)
+    traj = time_path(np.stack([q + np.array([0.15, 0, 0, 0, 0, 0, 0]), q]))
+    ck_true.sync(near)
+    assert all(ck_true.collision(s) is None for s in traj.q)
+    gate = SafetyGate(yes=True)
+    try:
+        res = gate.check(traj, scene=near)
+        assert not res.ok and res.reason.startswith("collision: "), res.reason
+        assert gate.check(traj, scene=far).ok
+    finally:
+        gate.close()
