@@ -77,11 +77,16 @@ def read_run(path, meta: dict | None = None):
             names = ", ".join(f"'{k}' v{v}" for k, v in sorted(bad, key=str))
             raise ValueError(f"written with message schema versions this build does not read: {names}")
         raise ValueError(rec.problem or "no scene was recorded")
-    try:
-        scenes = [r.msg.to_scene().validate() for r in scans]
-    except SceneError as e:
-        raise ValueError(f"a recorded scene is invalid: {e}") from None
-    times = [r.t for r in scans]
+    # a perceived scene can put two blocks a few mm into each other: that scan is left out (it
+    # would not load in the env); without a valid first scan there is no task to learn from
+    valid = []
+    for r in scans:
+        try:
+            valid.append((r.t, r.msg.to_scene().validate()))
+        except SceneError as e:
+            if r is scans[0]:
+                raise ValueError(f"a recorded scene is invalid: {e}") from None
+    times, scenes = [t for t, _ in valid], [s for _, s in valid]
     trouble = [r.t for r in rec.messages if isinstance(r.msg, LogMsg) and r.msg.level in ("warning", "error", "fatal")]
     restarts = []
     for t_bad in trouble:           # the last scan before each plan failure or fault

@@ -106,3 +106,28 @@ def test_a_recording_of_another_cell_configuration_is_refused_with_one_line(cell
     with pytest.raises(UsageError) as e:
         load_recordings(d, tasks={})
     assert "recorded on another cell configuration" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_perceived_scan_with_blocks_into_each_other_is_left_out_not_the_recording(recordings, monkeypatch):
+    """Perception can put two blocks a few mm into each other: that scan is left out of the
+    restarts, the recording's task stays; an invalid first scan leaves no task (the reason)."""
+    from cell.core.messages import SceneMsg
+    d, _ = recordings
+    task, _ = read_run(d / "run0.mcap")
+    real, calls = SceneMsg.to_scene, []
+
+    def into_each_other(self, after=1):
+        s = real(self)
+        calls.append(1)
+        if len(calls) > after:
+            s.blocks[1].pos = s.blocks[0].pos
+        return s
+
+    monkeypatch.setattr(SceneMsg, "to_scene", into_each_other)
+    task2, restarts2 = read_run(d / "run0.mcap")
+    assert task2.to_json() == task.to_json()
+    assert restarts2 and all(r.to_json() == task.to_json() for r in restarts2)   # the one valid scan
+    calls.clear()
+    monkeypatch.setattr(SceneMsg, "to_scene", lambda self: into_each_other(self, after=0))
+    with pytest.raises(ValueError, match="a recorded scene is invalid: .*overlaps"):
+        read_run(d / "run0.mcap")
