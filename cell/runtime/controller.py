@@ -281,12 +281,17 @@ class Controller:
             self.wait_for_components()
             refused: list[int] = []
             expected, focus_y = None, None        # what the next scan expects, and where it looks
+            if self.continues is not None:
+                # the recording's last scene: a standing pier's length cannot be measured from
+                # above, and a marker a deck now covers is kept where depth agrees with it
+                expected = self.continues.start
             for step in range(self.max_steps + 1):   # step: the design step being carried out
                 rep.steps = step
                 self._enter(Stage.SCAN, step, t0)
                 ts = time.monotonic()
                 if self.scanner is not None:
-                    scene = self.scanner.scan(step, prior=expected, focus_y=focus_y)
+                    scene = self.scanner.scan(step, prior=expected, focus_y=focus_y,
+                                              full=step == 0 and expected is not None)
                     scan = SceneMsg.of(scene, stage="scan", source="perception")
                     rep.scans.append(dict(step=step, **scene.meta.get("scan", {}),
                                           error=_error_summary(scene.meta.get("perception_vs_truth"))))
