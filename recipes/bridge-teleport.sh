@@ -36,9 +36,8 @@ PHASE3_END=7296000     # iteration 1900
 
 steps_done() {   # env steps in the run's checkpoint, 0 if none
     .venv/bin/python - "$1" <<'PY' 2>/dev/null || echo 0
-import sys, torch
-s = torch.load(f"runs/{sys.argv[1]}/checkpoint/trainer.pt", weights_only=False, map_location="cpu")
-print(s["env_steps"])
+import json, sys
+print(json.load(open(f"runs/{sys.argv[1]}/checkpoint/trainer.json"))["env_steps"])
 PY
 }
 
