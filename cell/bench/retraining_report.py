@@ -1,42 +1,80 @@
-"""docs/retraining.md from the four eval reports (before/after x recorded/headline):
-`python -m cell.bench.retraining_report BEFORE_REC BEFORE_HEAD AFTER_REC AFTER_HEAD POLICY_DIR`."""
+"""The before / after table of docs/retraining.md, from `cell eval` reports (each report's own
+command is in its row):
+
+    python -m cell.bench.retraining_report --own BEFORE AFTER SCRIPTED [SEARCH]
+        --headline BEFORE AFTER SCRIPTED [SEARCH] [--motion AFTER_MOTION] [--policy DIR]
+
+BEFORE and AFTER (the parent policy and the retrained one, read with the same seed) meet the
+same tasks, so they are paired task by task (McNemar's exact test, cell/bench/paired.py); the
+baselines go through the designer path of `cell eval` and carry their own intervals. Prints the
+Markdown table; the card of --policy gives the training time and env steps.
+"""
+from __future__ import annotations
+
+import argparse
 import json
 import sys
 from pathlib import Path
 
 
-def row(name, path):
-    r = json.loads(Path(path).read_text())
+def command(r: dict) -> str:
+    """The `cell eval` line a report came from, read back from what it records."""
+    who = "--designer scripted" if r.get("designer") == "scripted" else (
+        f"--designer search --policy {r['policy']}" if r.get("designer") == "search" else f"--policy {r['policy']}")
+    task = (f"--config {r['config']}" if r.get("config") else
+            f"--blocks {','.join(map(str, r['blocks']))} --gap-min {r['gap'][0]} --gap-max {r['gap'][1]}")
+    return f"cell eval {who} {task} --low-level {r['low_level']} --episodes {r['episodes']} --seed {r['seed']}"
+
+
+def _row(name: str, r: dict) -> str:
     lo, hi = r["ci95"]
-    return f"| {name} | {r['success_rate']:.3f} | {lo:.3f}–{hi:.3f} | {r['episodes']} |"
+    n = r["episodes"]
+    return (f"| {name} | {round(r['success_rate'] * n)}/{n} | {r['success_rate']:.3f} | {lo:.3f}–{hi:.3f} | "
+            f"`{command(r)}` |")
 
 
-def main():
-    br, bh, ar, ah, pol = sys.argv[1:6]
-    card = json.loads((Path(pol) / "policy.json").read_text())
-    files = card.get("recordings", [])
-    tr = card.get("training", {})
-    lines = ["# Offline retraining from the cell's recordings", "",
-             "Recordings: 20 twin builds of a cell whose tasks differ from the paper's distribution "
-             "(5 blocks: one standard, three short 0.10–0.18 m, one long; gaps 0.45–0.58 m), made by "
-             "`python -m cell.bench.make_cell_recordings out/recs-shortgap 20` with the shipped policy "
-             "(none verified: every run gives restart states from before its end).", "",
-             f"Retraining: `cell train --run retrain-shortgap --init policies/bridge-teleport "
-             f"--from-recordings out/recs-shortgap --mix 0.5 --export {pol} --max-minutes 15` — "
-             f"{tr.get('env_steps', '?')} env steps at the exported iteration, {tr.get('hours', '?')} h.", "",
-             "| policy / tasks | success | 95 % CI | episodes |", "|---|---|---|---|",
-             row("before, recorded tasks", br), row("before, headline (7 blocks, 0.55–0.75 m)", bh),
-             row("after, recorded tasks", ar), row("after, headline", ah), "",
-             "Commands: `cell eval --policy P --tasks-from out/recs-shortgap --episodes 40` and "
-             "`cell eval --policy P --episodes 64`.", "",
-             f"The new policy's card names the {len(files)} recordings it learned from, with SHA-256 hashes "
-             f"({pol}/policy.json, key `recordings`).", "",
-             "Reading: both policies are at the very start of training (0.6 M env steps against the paper's "
-             "2e7), so neither builds these bridges; the run shows the mechanism (recorded tasks mixed in, "
-             "failure states seeded into the PMR store at top priority, the card's provenance), not yet a gain."]
-    Path("docs/retraining.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines[8:14]))
+def table(title: str, paths: list) -> list:
+    from cell.bench.paired import compare
+    names = ("before (parent policy, open loop)", "after (retrained, open loop)", "scripted designer",
+             "default search")
+    reports = [json.loads(Path(p).read_text()) for p in paths]
+    lines = [f"**{title}**", "", "| designer | built | rate | 95 % CI | command |", "|---|---|---|---|---|"]
+    lines += [_row(n, r) for n, r in zip(names, reports)]
+    c = compare(reports[0], reports[1])
+    lines += ["", f"Paired, before against after on the same {c['episodes']} tasks: both {c['both']}, only before "
+                  f"{c['only_a']}, only after {c['only_b']}, neither {c['neither']}; McNemar p = {c['p']:.3g}.", ""]
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cell.bench.retraining_report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--own", nargs="+", required=True, metavar="REPORT")
+    ap.add_argument("--headline", nargs="+", required=True, metavar="REPORT")
+    ap.add_argument("--motion", metavar="REPORT", help="the after policy with the motion generator")
+    ap.add_argument("--policy", metavar="DIR", help="the retrained policy (its card: time and env steps)")
+    a = ap.parse_args(argv)
+    try:
+        for group in (a.own, a.headline):
+            if not 3 <= len(group) <= 4:
+                raise ValueError("--own and --headline take BEFORE AFTER SCRIPTED [SEARCH]")
+        lines = table("The cell's own tasks (cells/short-piers.toml), clearance low level", a.own)
+        lines += table("The headline (7 blocks, gap 0.55–0.75 m), clearance low level", a.headline)
+        if a.motion:
+            r = json.loads(Path(a.motion).read_text())
+            lines += ["| after, motion generator | built | rate | 95 % CI | command |", "|---|---|---|---|---|",
+                      _row("after (retrained), motion", r), ""]
+        if a.policy:
+            card = json.loads((Path(a.policy) / "policy.json").read_text())
+            tr = card.get("training", {})
+            lines += [f"Training ({a.policy}/policy.json): {tr.get('env_steps', '?')} env steps, "
+                      f"{tr.get('hours', '?')} h; parent `{card.get('parent', '?')}`; "
+                      f"{len(card.get('recordings', []))} recordings.", ""]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"retraining_report: {e}", file=sys.stderr)
+        return 2
+    print("\n".join(lines))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
