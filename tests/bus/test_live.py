@@ -91,3 +91,52 @@ def test_a_recording_replayed_live_serves_its_channels(tmp_path):
     finally:
         view.close()
     assert scene is not None and len([e for e in scene.entities if e.cubes]) >= 4      # 2 cliffs, 2 blocks
+
+
+def test_a_viewer_that_subscribes_and_never_reads_holds_nothing_up():
+    """A viewer subscribed to the camera that never reads its socket: 3,000 images of 300 kB
+    (its TCP buffers fill after a few) are all handed to the server (it drops what the viewer
+    cannot take instead of waiting), and a second viewer that reads still gets messages."""
+    import socket
+    import threading
+
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.well_known import MessageEncoding
+
+    from cell.bench.live_viewer import Viewer
+    from cell.runtime import recorder as R
+    from cell.runtime.live import LiveView
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    view = LiveView(port)
+    stalled = reader = None
+    try:
+        h = view.channel(R.TOPIC_COLOUR, CompressedImage.DESCRIPTOR.full_name, *R.proto_schema(CompressedImage),
+                         MessageEncoding.Protobuf)
+        stalled = Viewer.when_up("127.0.0.1", port, wait=30)
+        stalled.wait_for_topics([R.TOPIC_COLOUR], timeout=10)
+        stalled.subscribe([R.TOPIC_COLOUR])
+        sent = []
+        logger = threading.Thread(target=lambda: sent.extend(h.log(bytes(300_000), k) or 1 for k in range(3000)),
+                                  daemon=True)
+        logger.start()
+        logger.join(timeout=120)
+        assert not logger.is_alive() and len(sent) == 3000       # never blocked on the stalled viewer
+        reader = Viewer.when_up("127.0.0.1", port, wait=30)
+        reader.wait_for_topics([R.TOPIC_COLOUR], timeout=10)
+        reader.subscribe([R.TOPIC_COLOUR])
+        stop = threading.Event()
+        ticker = threading.Thread(target=lambda: [h.log(b"after", 1) for _ in iter(lambda: stop.wait(0.05), True)],
+                                  daemon=True)
+        ticker.start()                  # until the reader's subscription is in, messages go nowhere
+        try:
+            kinds = [reader.next()[0] for _ in range(20)]
+        finally:
+            stop.set()
+        assert "message" in kinds
+    finally:
+        for v in (stalled, reader):
+            if v is not None:
+                v.close()
+        view.close()
