@@ -8,9 +8,10 @@ placement may push a block out of the partial view's sight). After a placement o
 looks at the placed block and its neighbours, and a second one at the bridge's blocks out of
 its sight (a block laid against a deck can push them along it); blocks whose markers it cannot
 see keep the pose the cell expects of them (the last estimate, with the executed placement
-applied) where depth agrees (perception/blocks.py), and a disagreement or a block below the confidence threshold is looked
-at again from the nearest table viewpoint before the scan gives up, naming the block. After a
-step that moved nothing the scene is as last scanned, and no motion is spent on it.
+applied) where depth agrees (perception/blocks.py), and a disagreement or a block below the
+confidence threshold is looked at again from the nearest table viewpoint before the scan gives
+up, naming the block. After a step that moved nothing the scene is as last scanned, and no
+motion is spent on it.
 """
 from __future__ import annotations
 
