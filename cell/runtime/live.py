@@ -20,6 +20,7 @@ from cell.core.errors import UsageError
 DEFAULT_PORT = 8765
 LATEST_TOPICS = ("/scene", "/tf")            # re-sent to a viewer that subscribes late
 TF_KEEP = 32                                 # the last /tf messages: one arm tree and the camera's
+STOP_WAIT_S = 2.0                            # how long closing waits for the viewers to let go
 
 
 def check_port(host: str, port: int) -> None:
@@ -141,6 +142,12 @@ class LiveView:
         return sent
 
     def close(self):
+        if self._stop.is_set():             # closed already (its stop may still be waiting)
+            return
         self._stop.set()
         self._thread.join(timeout=1.0)
-        self.server.stop()
+        # the server's stop waits for every viewer's close handshake, which a viewer that never
+        # reads never completes: the build waits STOP_WAIT_S for it, then goes on without it
+        stopper = threading.Thread(target=self.server.stop, daemon=True, name="live-stop")
+        stopper.start()
+        stopper.join(STOP_WAIT_S)

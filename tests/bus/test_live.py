@@ -96,7 +96,8 @@ def test_a_recording_replayed_live_serves_its_channels(tmp_path):
 def test_a_viewer_that_subscribes_and_never_reads_holds_nothing_up():
     """A viewer subscribed to the camera that never reads its socket: 3,000 images of 300 kB
     (its TCP buffers fill after a few) are all handed to the server (it drops what the viewer
-    cannot take instead of waiting), and a second viewer that reads still gets messages."""
+    cannot take instead of waiting), a second viewer that reads still gets messages, and the
+    build's end (closing the live view) does not wait for the stalled viewer to let go."""
     import socket
     import threading
 
@@ -135,6 +136,10 @@ def test_a_viewer_that_subscribes_and_never_reads_holds_nothing_up():
         finally:
             stop.set()
         assert "message" in kinds
+        closer = threading.Thread(target=view.close, daemon=True)
+        closer.start()                  # the stalled viewer still connected, and still not reading
+        closer.join(timeout=60)
+        assert not closer.is_alive()    # the server's stop alone would wait for it for ever
     finally:
         for v in (stalled, reader):
             if v is not None:
