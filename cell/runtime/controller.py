@@ -261,14 +261,15 @@ class Controller:
     def _partial(scene: Scene) -> bool:
         return len(scene.meta.get("scan", {}).get("views", ())) < 4
 
-    def _scan_whole(self, step: int, scene: Scene, refused, rep) -> tuple:
-        """The whole table seen again (the prior for hidden markers) -> (scene, its verdict)."""
+    def _scan_whole(self, step: int, scene: Scene, refused, rep, margin: float | None) -> tuple:
+        """The whole table seen again (the prior for hidden markers) -> (scene, its verdict, its
+        holes near rays)."""
         scene = self.scanner.scan(step, prior=scene, full=True)
         scene.meta.update(step=step, refused=list(refused))
         self.bus.publish(SCENE, SceneMsg.of(scene, stage="scan", source="perception"))
         rep.scans.append(dict(step=step, **scene.meta.get("scan", {}),
                               error=_error_summary(scene.meta.get("perception_vs_truth"))))
-        return scene, verify(scene)
+        return (scene, *_judge(scene, margin))
 
     def run(self) -> Report:
         """scan -> design -> plan -> execute -> verify, step after step, to a verdict or a fault.
@@ -318,8 +319,7 @@ class Controller:
                 verdict, holes = _judge(scene, margin)
                 if verdict.success and not holes and self.scanner is not None and self._partial(scene):
                     # standing in a partial scan: judged on the whole table, seen again
-                    scene, verdict = self._scan_whole(step, scene, refused, rep)
-                    holes = holes_near_rays(scene) if verdict.success and margin else []
+                    scene, verdict, holes = self._scan_whole(step, scene, refused, rep, margin)
                 verdict.step = step
                 self.bus.publish(VERDICT, verdict)
                 rep.final_scene, rep.final_verdict = scene, verdict
@@ -352,7 +352,7 @@ class Controller:
                 if ins.done and scene.meta.get("cover"):
                     # nothing to cover it with: the verdict as it stands, on the whole table
                     if self._partial(scene):
-                        scene, verdict = self._scan_whole(step, scene, refused, rep)
+                        scene, verdict, _ = self._scan_whole(step, scene, refused, rep, None)
                         verdict.step = step
                         self.bus.publish(VERDICT, verdict)
                         rep.final_scene, rep.final_verdict = scene, verdict
