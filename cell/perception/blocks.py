@@ -407,6 +407,7 @@ HIDDEN_TOL = 0.015
 HIDDEN_THROUGH_MAX = 0.2
 HIDDEN_MIN_RAYS = 50
 KEPT_CONFIDENCE = 0.6           # an agreeing hidden block: enough to design from, below a seen one
+NOT_IN_VIEW = "marker not in view: as last scanned"    # the reason a block no view looked at is kept
 
 
 AGREE_MM, AGREE_DEG = 5.0, 3.0    # a seen block this near its expected pose confirms it
@@ -487,7 +488,7 @@ def _keep_hidden(missing, prior: Scene, depths, cfg: PerceptionConfig) -> tuple:
         entry, measured = np.concatenate(entry or [np.zeros(0)]), np.concatenate(measured or [np.zeros(0)])
         n = len(entry)
         if n < HIDDEN_MIN_RAYS:
-            kept[m] = (thing, KEPT_CONFIDENCE, "marker not in view: as last scanned")
+            kept[m] = (thing, KEPT_CONFIDENCE, NOT_IN_VIEW)
             continue
         through = float(np.mean(measured > entry + HIDDEN_TOL))
         if through <= HIDDEN_THROUGH_MAX:

@@ -146,9 +146,10 @@ class Scanner:
     def _unseen_on_bridge(scene: Scene) -> list:
         """Blocks on the bridge no view of this scan looked at (kept as last scanned): a block laid
         against a deck can shift its neighbours along it, out of the view at the placed block."""
+        from cell.perception.blocks import NOT_IN_VIEW
         blocks = scene.meta.get("blocks", {})
         return [b for b in scene.blocks if abs(b.pos[0] - CLIFF_X) < 0.1
-                and str(blocks.get(str(b.id), {}).get("kept", "")).startswith("marker not in view")]
+                and blocks.get(str(b.id), {}).get("kept") == NOT_IN_VIEW]
 
     def _low(self, scene: Scene) -> list:
         conf = scene.meta.get("confidence", {})
