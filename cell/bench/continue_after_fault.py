@@ -24,10 +24,6 @@ from pathlib import Path
 from cell.core.paths import ROOT
 
 
-class _Stop(Exception):
-    pass
-
-
 def _cell(*args, timeout=3600):
     p = subprocess.run([sys.executable, "-m", "cell.cli", *map(str, args)], cwd=ROOT, capture_output=True,
                        text=True, timeout=timeout)
@@ -64,22 +60,20 @@ def main(argv=None) -> int:
             raise RuntimeError(f"the emulator did not start: {line.strip()}")
         build = ("build", "--arm", "xarm", "--ip", a.host, "--camera", "emulator", "--yes",
                  *(("--speed", a.speed) if a.speed else ()))
-        rc, out, err = _cell(*build, *task, "--out", first)
-        row.update(first_exit=rc, first_said=(err.strip().splitlines() or [""])[-1])
+        rc, out, first_err = _cell(*build, *task, "--out", first)
+        row.update(first_exit=rc, first_said=(first_err.strip().splitlines() or [""])[-1])
         rc, out, err = _cell("arm", "clear", "--ip", a.host, "--yes")
         row.update(clear_exit=rc)
         try:
             c = read_continuation(str(first))
         except UsageError as e:               # the first build stopped before anything to continue
-            row.update(continuation=str(e), first_err=err.strip().splitlines()[-3:])
-            raise _Stop() from None
-        row.update(placed_before=sorted(c.placed), pending=None if c.pending is None else c.pending.block_id,
-                   pending_begun=c.executed)
-        rc, out, err = _cell(*build, "--continue", first, "--out", second)
-        row.update(continued_exit=rc, continued_said=next((ln for ln in out.splitlines() if "bridge" in ln), "")
-                   or (err.strip().splitlines() or [""])[-1])
-    except _Stop:
-        pass
+            row.update(continuation=str(e), first_err=first_err.strip().splitlines()[-3:])
+        else:
+            row.update(placed_before=sorted(c.placed), pending=None if c.pending is None else c.pending.block_id,
+                       pending_begun=c.executed)
+            rc, out, err = _cell(*build, "--continue", first, "--out", second)
+            row.update(continued_exit=rc, continued_said=next((ln for ln in out.splitlines() if "bridge" in ln), "")
+                       or (err.strip().splitlines() or [""])[-1])
     finally:
         emu.terminate()
         emu.wait(timeout=30)
