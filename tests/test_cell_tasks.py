@@ -81,3 +81,36 @@ def test_train_takes_the_cells_blocks_and_gap():
     assert cfg.n_choices == (7,) and tuple(cfg.gap_range) == (0.40, 0.60)
     assert cfg.task_lengths[0] == 0.19 and list(cfg.task_lengths[6]) == [0.22, 0.25]
     assert cfg.cell_config == str(SHORT)
+
+
+def test_a_headline_share_mixes_headline_tasks_into_the_cells_and_zero_changes_no_draw():
+    import dataclasses
+
+    from cell.core.config import load_config
+    cfg = task_config_of(load_config(SHORT).tasks)
+    mixed = dataclasses.replace(cfg, headline=0.5)
+    kinds = []
+    for seed in range(40):
+        s = task_from_seed(seed, mixed)
+        lengths = [b.length for b in s.blocks]
+        headline = 0.55 <= s.gap <= 0.75 and lengths[:3] == [0.2] * 3
+        assert headline or (lengths[:3] == [0.19] * 3 and 0.40 <= s.gap <= 0.60)
+        kinds.append(headline)
+    assert 10 <= sum(kinds) <= 30                   # about half of 40
+    # a share of 0 draws exactly the cell's tasks, seed for seed
+    zero = dataclasses.replace(cfg, headline=0.0)
+    assert all(task_from_seed(s, zero).to_dict() == task_from_seed(s, cfg).to_dict() for s in range(10))
+
+
+def test_train_takes_a_headline_share_with_a_config_only():
+    import argparse
+
+    from cell.cli import train
+    p = argparse.ArgumentParser()
+    train.add_args(p)
+    cfg = train._config_from_args(p.parse_args(["--config", str(SHORT), "--headline-share", "0.3"]))
+    assert cfg.headline_share == 0.3
+    assert_usage_error(*cell("train", "--headline-share", "0.3", "--steps", 30, "--run", "x"), "--headline-share",
+                       "--config")
+    assert_usage_error(*cell("train", "--config", SHORT, "--headline-share", "1.5", "--steps", 30, "--run", "x"),
+                       "--headline-share", "[0, 1]")

@@ -118,6 +118,11 @@ def _check_numbers(args):
     for flag, v in finite.items():
         if not math.isfinite(v) or v < 0 or (flag in ("--steps", "--checkpoint-every") and v == 0):
             raise UsageError(f"{flag}: a finite number {'above' if flag in ('--steps', '--checkpoint-every') else 'of at least'} 0, got {v}")
+    hs = getattr(args, "headline_share", None)
+    if hs is not None and not 0 <= hs <= 1:
+        raise UsageError(f"--headline-share: a probability in [0, 1], got {hs}")
+    if hs and not args.resume and not getattr(args, "config", None):
+        raise UsageError("--headline-share: with --config only (it mixes headline tasks into a cell's own)")
     if args.eval_every < 0 or args.eval_episodes < 1:
         raise UsageError(f"--eval-every: 0 (never) or more, --eval-episodes: 1 or more, got {args.eval_every}, {args.eval_episodes}")
     for flag, folder in (("--export", args.export), ("--resume-point", args.resume_point)):

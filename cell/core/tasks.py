@@ -48,6 +48,8 @@ class TaskConfig:
     mix: float = 0.0                      # ... with this probability per fresh reset
     lengths: tuple = ()                   # a cell's own blocks: per block a length or (low, high);
                                           # set, it replaces n_choices and the paper's length draw
+    headline: float = 0.0                 # with lengths: this share of draws is a headline task
+                                          # (retraining on a cell's blocks forgets the paper's)
 
 
 def task_config_of(tasks, n: int | None = None) -> TaskConfig | None:
@@ -103,6 +105,9 @@ def sample_task(rng: np.random.Generator, cfg: TaskConfig | None = None, n: int 
     cfg = cfg or TaskConfig()
     if cfg.scenes and cfg.mix > 0 and rng.random() < cfg.mix:
         return cfg.scenes[int(rng.integers(len(cfg.scenes)))].copy()
+    if cfg.lengths and cfg.headline > 0 and rng.random() < cfg.headline:
+        return sample_task(rng, TaskConfig(n_choices=(HEADLINE["n_blocks"],), gap_range=HEADLINE["gap_range"],
+                                           shift=cfg.shift))
     if cfg.lengths:                 # a cell's own blocks: redrawn until they can span the gap at all
         n, gap = len(cfg.lengths), float(rng.uniform(*cfg.gap_range))
         lengths = _spec_lengths(rng, cfg.lengths)

@@ -136,6 +136,10 @@ class TrainConfig:
         "--from-recordings", metavar="DIR",
         help="learn from the cell's recordings: their tasks and the states right before their failures"))
     mix: float = field(default=0.5, metadata=flag("--mix", type=float, help="share of recorded tasks at fresh resets"))
+    headline_share: float = field(default=0.0, metadata=flag(
+        "--headline-share", type=float, resumable=True, metavar="P",
+        help="with --config: this share of fresh resets draws a headline task instead (7 blocks, "
+             "gap 0.55-0.75 m), so the parent's skill is kept (default 0; on --resume, overrides the run's)"))
     # probability that a fresh reset starts from a scripted partial bridge instead (demos.py;
     # a departure from the paper, 0 = the paper's rho_0); the pool: demo_tasks scripted builds
     demo_rate: float = field(default=0.0, metadata=flag(
@@ -231,7 +235,8 @@ class Trainer:
         gaps = tuple(self.cfg.gap_range) if self.cfg.gap_range else None
         return TaskConfig(n_choices=tuple(self.cfg.n_choices), hard_ratio=dict(self.hard_ratio),
                           gap_range=gaps, scenes=scenes, mix=self.cfg.mix if scenes else 0.0,
-                          lengths=_spec(self.cfg.task_lengths))
+                          lengths=_spec(self.cfg.task_lengths),
+                          headline=self.cfg.headline_share if self.cfg.task_lengths else 0.0)
 
     def _load_recordings(self, folder):
         """Recorded initial scenes become tasks; scenes right before a failure seed the PMR
@@ -498,7 +503,8 @@ class Trainer:
             cfg = TaskConfig(n_choices=(n,), gap_range=hard_range(n))
             if self.cfg.task_lengths:            # a cell's own tasks: evaluated on them
                 cfg = TaskConfig(n_choices=(n,), gap_range=tuple(self.cfg.gap_range),
-                                 lengths=_spec(self.cfg.task_lengths))
+                                 lengths=_spec(self.cfg.task_lengths),
+                          headline=self.cfg.headline_share if self.cfg.task_lengths else 0.0)
             res = run_episodes(self.model, self.venv, cfg, self.cfg.eval_episodes, seed=10 ** 6 + self.iter)
             out[f"eval_hard_{n}"] = res["success_rate"]
         self.venv.set_cfg(self._task_cfg())
