@@ -29,6 +29,11 @@ from cell.sim_twin.world import UNPADDED
 # where a held block rests (pick and place) it may sink this far into its support or a
 # neighbour: designer targets are binned (DesignEnv's "clearance" low level reads it too)
 HELD_TOL = 0.004
+# off its rests the planner keeps a held block this far from everything; the safety gate, which
+# checks the block where the twin grasped it, refuses only a touch. The twin grasps a block where
+# physics puts it, in twin builds on camera scans up to 1.4 mm and 0.5 deg from the scanned pose
+# the plan assumed (1.3 mm more at a 30 cm block's end): a plan that grazes is refused for that
+GRASP_SLACK = 0.003
 
 _ompl_quiet = False
 
@@ -87,15 +92,16 @@ class CollisionChecker:
     """`valid(q)`: the arm at q (and the held block, if any) is collision-free."""
 
     def __init__(self, robot: Robot, robot_margin: float = 0.0, held_tol: float = HELD_TOL,
-                 held_clearance: float = 0.002, rest_radius: float = 0.015):
+                 held_clearance: float = 0.0, rest_radius: float = 0.015):
         self.robot = robot
         self.w = robot.world
         self.p = robot.p
         self.body = robot.body
         self.robot_margin = robot_margin      # arm vs anything: any penetration is a collision
         # held block vs obstacles: where it rests (pick and place, within rest_radius) it may
-        # sink held_tol into its support (designer targets are binned); anywhere else it must
-        # keep held_clearance: in the twin a welded block that grazes a cliff edge stops the arm
+        # sink held_tol into its support (designer targets are binned); anywhere else it may
+        # not touch (in the twin a welded block that grazes a cliff edge stops the arm) and must
+        # keep held_clearance (contact points report touches only: measured by closest points)
         self.held_tol = held_tol
         self.held_clearance = held_clearance
         self.rest_radius = rest_radius
@@ -215,7 +221,7 @@ class CollisionChecker:
             bpos, bquat = p.multiplyTransforms(fpos, fquat, *self._held_pq)
             p.resetBasePositionAndOrientation(held, bpos, bquat)
             resting = any(np.linalg.norm(np.subtract(bpos, r)) < self.rest_radius for r in self._rest_at)
-            limit = -self.held_tol if resting else self.held_clearance
+            limit = -self.held_tol if resting else 0.0
             if self.fence is not None and self._outside(p.getAABB(held)):
                 return f"fence: the held block reaches {self._outside(p.getAABB(held))}"
         p.performCollisionDetection()
@@ -226,6 +232,10 @@ class CollisionChecker:
             for c in p.getContactPoints(bodyA=held):
                 if c[2] not in (body, self.camera) and c[8] < limit:
                     return f"held block vs body {c[2]}"
+            if not resting and self.held_clearance > 0:
+                near = self._near_held(held, self.held_clearance)
+                if near is not None:
+                    return f"held block within {self.held_clearance * 1000:.1f} mm of body {near}"
         if self.camera is not None:
             for c in p.getContactPoints(bodyA=self.camera):
                 if c[2] != body and c[8] < -self.robot_margin:
@@ -235,6 +245,16 @@ class CollisionChecker:
                 if part is not None and p.getClosestPoints(part, b, d):
                     return f"{'camera' if part == self.camera else 'arm'} within {1000 * d:.1f} mm of body {b}"
         return self._self_collision(boxes)
+
+    def _near_held(self, held: int, d: float):
+        """A body (not the arm, its camera or the block) within d of the held block, or None:
+        closest points only for the bodies whose boxes come within d (usually none)."""
+        p = self.p
+        lo, hi = p.getAABB(held)
+        for b, _ in p.getOverlappingObjects([v - d for v in lo], [v + d for v in hi]) or ():
+            if b not in (held, self.body, self.camera) and p.getClosestPoints(held, b, d):
+                return b
+        return None
 
     def keep_clear(self, q_start, clearance: float):
         """From q_start on, the arm and camera keep `clearance` from every block, or the distance

@@ -22,7 +22,7 @@ from cell.core.scene import Scene
 from cell.planner.failures import Failure, PlanFailure
 from cell.planner.frames import inv, pos_quat, pose, trans
 from cell.planner.grasps import MIN_FLANGE_Z, NAMES, SYMMETRIES, Grasp, feasible_grasps
-from cell.planner.motion import HELD_TOL, CollisionChecker, MotionPlanner, PlannerSettings
+from cell.planner.motion import GRASP_SLACK, HELD_TOL, CollisionChecker, MotionPlanner, PlannerSettings
 from cell.planner.repair import nearest_clear, repair_radius
 from cell.planner.robot import Limits, Robot
 from cell.planner.timing import DEFAULT_RATE, Trajectory, time_path, validate
@@ -95,7 +95,7 @@ class PickPlacePlanner:
                  link_pad: float = 0.0):
         self.robot = robot or Robot(limits=limits or Limits(), seed=seed, link_pad=link_pad)
         self.limits = limits or self.robot.limits
-        self.checker = CollisionChecker(self.robot)
+        self.checker = CollisionChecker(self.robot, held_clearance=GRASP_SLACK)
         self.motion = MotionPlanner(self.checker, settings, seed)
         self.settings = settings
         self.rate = rate
