@@ -19,6 +19,13 @@ from pathlib import Path
 from cell.core.paths import ROOT
 
 _SAID = re.compile(r"bridge built and verified: (\d+) design steps.*?, ([\d.]+) s")
+_STAGE = re.compile(r"^\[\s*([\d.]+) s\] step\s+\d+\s+(\w+)", re.M)
+
+
+def _scan_seconds(text: str) -> float:
+    """The build's time in its scan stages, from its progress lines (a stage lasts until the next)."""
+    marks = [(float(t), stage) for t, stage in _STAGE.findall(text)]
+    return round(sum(b[0] - a[0] for a, b in zip(marks, marks[1:]) if a[1] == "scan"), 1)
 
 
 def _one(seed: int, truth: bool, out: Path) -> dict:
@@ -31,7 +38,8 @@ def _one(seed: int, truth: bool, out: Path) -> dict:
     wall = time.monotonic() - t0
     m = _SAID.search(p.stdout + p.stderr)
     return dict(scans="ground truth" if truth else "perception", exit=p.returncode, wall_s=round(wall, 1),
-                build_s=float(m.group(2)) if m else None, steps=int(m.group(1)) if m else None)
+                build_s=float(m.group(2)) if m else None, steps=int(m.group(1)) if m else None,
+                scan_s=_scan_seconds(p.stdout + p.stderr))
 
 
 def run(seed: int, repeats: int) -> dict:
@@ -47,7 +55,7 @@ def run(seed: int, repeats: int) -> dict:
         return statistics.median(xs) if xs else None
 
     out = dict(seed=seed, repeats=repeats, rows=rows, verified=all(r["exit"] == 0 for r in rows))
-    for key in ("build_s", "wall_s"):
+    for key in ("build_s", "wall_s", "scan_s"):
         ref, ours = med("ground truth", key), med("perception", key)
         out[key] = dict(ground_truth=ref, perception=ours,
                         ratio=round(ours / ref, 2) if ref and ours else None)
@@ -68,7 +76,8 @@ def main(argv=None) -> int:
         print(json.dumps(r, indent=1))
     else:
         print(f"cell build --twin --seed {a.seed}, {a.repeats} builds of each, medians:")
-        for key, name in (("build_s", "the build's time"), ("wall_s", "the command's wall time")):
+        for key, name in (("build_s", "the build's time (verified builds)"), ("wall_s", "the command's wall time"),
+                          ("scan_s", "its time in scans")):
             x = r[key]
             print(f"  {name}: ground truth {x['ground_truth']} s, perception {x['perception']} s, x{x['ratio']}")
         print(f"  every build verified: {'yes' if r['verified'] else 'no'}")

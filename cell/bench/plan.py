@@ -51,6 +51,9 @@ def add_args(p):
     p.add_argument("--link-pad", type=float, default=0.0, metavar="M",
                    help="grow every link but the fingers by M metres (a real arm's plans: "
                         "cell.planner.robot.LINK_PAD; default 0, the twin's)")
+    p.add_argument("--grasp-slack", type=float, default=None, metavar="M",
+                   help="how far our planner keeps a held block from everything off its rests "
+                        "(default cell.planner.motion.GRASP_SLACK; 0: a touch only, as the gate)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object")
 
 
@@ -212,14 +215,19 @@ def run(args) -> int:
         cases = make_instructions(args.instructions, args.seed)
     if not 0 <= args.link_pad <= 0.05:
         raise UsageError(f"--link-pad: metres in [0, 0.05], got {args.link_pad}")
+    from cell.planner.motion import GRASP_SLACK
+    slack = GRASP_SLACK if args.grasp_slack is None else args.grasp_slack
+    if not 0 <= slack <= 0.05:
+        raise UsageError(f"--grasp-slack: metres in [0, 0.05], got {slack}")
     robot = Robot(seed=args.seed, link_pad=args.link_pad)
     try:
         offsets = tuple(float(x) for x in str(args.grasp_offsets).split(","))
     except ValueError:
         raise UsageError(f"--grasp-offsets: not a list of numbers: {args.grasp_offsets}") from None
     ours = PickPlacePlanner(robot, PlannerSettings(time_limit=args.time_limit), rate=args.rate, seed=args.seed,
-                            grasp_offsets=offsets, repair=args.repair)
-    ref = None if args.no_reference else PickPlacePlanner(robot, REFERENCE_SETTINGS, rate=args.rate, seed=args.seed)
+                            grasp_offsets=offsets, repair=args.repair, grasp_slack=slack)
+    ref = None if args.no_reference else PickPlacePlanner(robot, REFERENCE_SETTINGS, rate=args.rate, seed=args.seed,
+                                                          grasp_slack=0.0)
     arm = None if args.no_twin else TwinArm(release_sigma=args.release_sigma, seed=args.seed, home=robot.home_q())
     from cell.core.progress import Progress
     res_ours, res_ref, errs, exec_fail, exec_detail = [], [], [], {}, []
@@ -282,6 +290,7 @@ def run(args) -> int:
                                f"grasp offsets {list(offsets)}" + (", target repair" if args.repair else ""))
     report["ref_settings"] = "straight, then RRT-Connect 20 iterations x 3, 0.05 rad, no time limit"
     report["link_pad_m"] = args.link_pad
+    report["grasp_slack_m"] = slack
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     robot.world.close()
     if not args.json:

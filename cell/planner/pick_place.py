@@ -92,10 +92,10 @@ class PickPlacePlanner:
     def __init__(self, robot: Robot | None = None, settings: PlannerSettings = PlannerSettings(),
                  limits: Limits | None = None, rate: float = DEFAULT_RATE, seed: int = 0,
                  max_time: float = 6.0, grasp_offsets: tuple = (0.0,), repair: bool | tuple = False,
-                 link_pad: float = 0.0):
+                 link_pad: float = 0.0, grasp_slack: float = GRASP_SLACK):
         self.robot = robot or Robot(limits=limits or Limits(), seed=seed, link_pad=link_pad)
         self.limits = limits or self.robot.limits
-        self.checker = CollisionChecker(self.robot, held_clearance=GRASP_SLACK)
+        self.checker = CollisionChecker(self.robot, held_clearance=grasp_slack)
         self.motion = MotionPlanner(self.checker, settings, seed)
         self.settings = settings
         self.rate = rate
