@@ -361,6 +361,17 @@ class Controller:
                                 "bridge verified (a hole near a ray left uncovered: no spare block can be laid "
                                 "over it)" if verdict.success else "no bridge in the whole scan, nothing left to place")
                     break
+                if ins.done and self.scanner is not None and self._partial(scene):
+                    # nothing left to place on a partial scan: the whole table judged before giving
+                    # up (a ray in a joint's hole may be a millimetre of one view's estimate)
+                    scene, verdict, _ = self._scan_whole(step, scene, refused, rep, None)
+                    verdict.step = step
+                    self.bus.publish(VERDICT, verdict)
+                    rep.final_scene, rep.final_verdict = scene, verdict
+                    if verdict.success:
+                        rep.verified = True
+                        self._enter(Stage.DONE, step, t0, "bridge verified (the whole table seen again)")
+                        break
                 if ins.done:
                     # the designer's no-op on a bridge that does not stand: nothing moves, so the
                     # scene it would be asked about next is this one, and so would its answer

@@ -160,3 +160,54 @@ def test_a_later_scan_looks_again_at_bridge_blocks_out_of_its_view(monkeypatch):
     sc.scan(1, prior=scene, focus_y=0.40)
     assert [n for n, _ in shots] == ["view at y 0.40", "view at y 0.85"]   # block 2 is in its slot
     assert estimates == [1, 2]
+
+
+class PartialShiftedScanner(ShiftedScanner):
+    """One view after each placement, off by `shift` once the bridge stands; the whole table
+    (four views) as it truly is."""
+
+    def scan(self, step, prior=None, focus_y=None, full=False):
+        s = super().scan(step, prior, focus_y, full)
+        if full:
+            with self.twin.lock:
+                s = self.twin.world.read_scene()
+            s.meta["scan"] = {"views": [0, 1, 2, 3]}
+            s.meta["confidence"] = {str(b.id): 1.0 for b in s.blocks}
+        elif step:
+            s.meta["scan"] = {"views": [0]}
+        return s
+
+
+def test_with_nothing_left_to_place_on_a_partial_scan_the_whole_table_is_judged_before_giving_up():
+    from cell.core.scene import skyline_ray_ys
+    global TASK
+    saved, TASK = TASK, ([0.2, 0.25, 0.25], 0.41)        # a pier and two decks: nothing left over
+    try:
+        scene = make_scene(*TASK)
+        placed = plan(scene)
+        decks = sorted((p for p in placed if abs(p.theta) < 1e-6), key=lambda p: p.y)
+        end = decks[0].y + scene.blocks[decks[0].index].length / 2
+        start = decks[1].y - scene.blocks[decks[1].index].length / 2
+        rays = skyline_ray_ys(*scene.faces)
+        k = int((rays > end).argmax())
+        # the one view's estimate moves the joint's hole over the ray beside it
+        shift = float(rays[k] - (end + start) / 2) if rays[k] - start < end - rays[k - 1] else \
+            float(rays[k - 1] - (end + start) / 2)
+        a, b = Bus.pair()
+        services = []
+        try:
+            twin, _ = serve_twin(a, scene, low_level="teleport")
+            services += [twin, PlannerService(a, low_level="teleport"), DesignerService(a, scripted=True)]
+            rep = Controller(a, scanner=PartialShiftedScanner(twin, shift), max_steps=12).run()
+            with twin.lock:
+                stands = verify(twin.world.read_scene()).success
+        finally:
+            for s in services:
+                if hasattr(s, "close"):
+                    s.close()
+            a.close()
+            b.close()
+        assert stands and rep.verified and not rep.nothing_left, rep
+        assert len(rep.final_scene.meta["scan"]["views"]) == 4
+    finally:
+        TASK = saved
