@@ -230,6 +230,8 @@ def run(args) -> int:
         stint.update(gap_range=list(cfg.gap_range))
     if cfg.lr != TrainConfig.lr:
         stint.update(lr=cfg.lr)
+    if cfg.headline_share:
+        stint.update(headline_share=cfg.headline_share)
     card_stints = []
     if export and (export / "policy.json").exists():
         try:
