@@ -52,7 +52,7 @@ def run(seed: int, repeats: int) -> dict:
 
     def med(kind, key):
         xs = [r[key] for r in rows if r["scans"] == kind and r[key] is not None]
-        return statistics.median(xs) if xs else None
+        return round(statistics.median(xs), 2) if xs else None
 
     out = dict(seed=seed, repeats=repeats, rows=rows, verified=all(r["exit"] == 0 for r in rows))
     for key in ("build_s", "wall_s", "scan_s"):
