@@ -114,3 +114,18 @@ def test_train_takes_a_headline_share_with_a_config_only():
                        "--config")
     assert_usage_error(*cell("train", "--config", SHORT, "--headline-share", "1.5", "--steps", 30, "--run", "x"),
                        "--headline-share", "[0, 1]")
+
+
+def test_the_headline_share_mixes_training_tasks_and_leaves_the_in_run_evaluation_on_the_cells():
+    import argparse
+    from types import SimpleNamespace
+
+    from cell.cli import train
+    from cell.trainer.ppg import Trainer
+    p = argparse.ArgumentParser()
+    train.add_args(p)
+    cfg = train._config_from_args(p.parse_args(["--config", str(SHORT), "--headline-share", "0.7"]))
+    me = SimpleNamespace(cfg=cfg, recorded=None, hard_ratio={7: 0.01})
+    assert Trainer._task_cfg(me).headline == 0.7
+    ev = Trainer._eval_cfg(me, 7)
+    assert ev.headline == 0.0 and ev.lengths and tuple(ev.gap_range) == (0.40, 0.60)

@@ -500,15 +500,18 @@ class Trainer:
         from cell.trainer.evaluate import run_episodes
         out = {}
         for n in self.cfg.n_choices:
-            cfg = TaskConfig(n_choices=(n,), gap_range=hard_range(n))
-            if self.cfg.task_lengths:            # a cell's own tasks: evaluated on them
-                cfg = TaskConfig(n_choices=(n,), gap_range=tuple(self.cfg.gap_range),
-                                 lengths=_spec(self.cfg.task_lengths),
-                          headline=self.cfg.headline_share if self.cfg.task_lengths else 0.0)
-            res = run_episodes(self.model, self.venv, cfg, self.cfg.eval_episodes, seed=10 ** 6 + self.iter)
+            res = run_episodes(self.model, self.venv, self._eval_cfg(n), self.cfg.eval_episodes,
+                               seed=10 ** 6 + self.iter)
             out[f"eval_hard_{n}"] = res["success_rate"]
         self.venv.set_cfg(self._task_cfg())
         return out
+
+    def _eval_cfg(self, n: int) -> TaskConfig:
+        """The in-run evaluation's tasks for N blocks: the hard range, or a cell's own tasks only
+        (a headline share is for training: the evaluation reads the cell)."""
+        if self.cfg.task_lengths:
+            return TaskConfig(n_choices=(n,), gap_range=tuple(self.cfg.gap_range), lengths=_spec(self.cfg.task_lengths))
+        return TaskConfig(n_choices=(n,), gap_range=hard_range(n))
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state(self, pmr_items: int | None = None) -> dict:
