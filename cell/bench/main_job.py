@@ -36,10 +36,11 @@ def _one(seed: int, truth: bool, out: Path) -> dict:
     t0 = time.monotonic()
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.monotonic() - t0
-    m = _SAID.search(p.stdout + p.stderr)
+    said = p.stdout + p.stderr
+    m = _SAID.search(said)
     return dict(scans="ground truth" if truth else "perception", exit=p.returncode, wall_s=round(wall, 1),
                 build_s=float(m.group(2)) if m else None, steps=int(m.group(1)) if m else None,
-                scan_s=_scan_seconds(p.stdout + p.stderr))
+                scan_s=_scan_seconds(said))
 
 
 def run(seed: int, repeats: int) -> dict:

@@ -271,6 +271,14 @@ class Controller:
                               error=_error_summary(scene.meta.get("perception_vs_truth"))))
         return (scene, *_judge(scene, margin))
 
+    def _verdict_on_whole(self, step: int, scene: Scene, refused, rep) -> tuple:
+        """The last verdict, on the whole table seen again -> (scene, verdict); published."""
+        scene, verdict, _ = self._scan_whole(step, scene, refused, rep, None)
+        verdict.step = step
+        self.bus.publish(VERDICT, verdict)
+        rep.final_scene, rep.final_verdict = scene, verdict
+        return scene, verdict
+
     def run(self) -> Report:
         """scan -> design -> plan -> execute -> verify, step after step, to a verdict or a fault.
 
@@ -352,10 +360,7 @@ class Controller:
                 if ins.done and scene.meta.get("cover"):
                     # nothing to cover it with: the verdict as it stands, on the whole table
                     if self._partial(scene):
-                        scene, verdict, _ = self._scan_whole(step, scene, refused, rep, None)
-                        verdict.step = step
-                        self.bus.publish(VERDICT, verdict)
-                        rep.final_scene, rep.final_verdict = scene, verdict
+                        scene, verdict = self._verdict_on_whole(step, scene, refused, rep)
                     rep.verified = verdict.success
                     self._enter(Stage.DONE if verdict.success else Stage.FAILED, step, t0,
                                 "bridge verified (a hole near a ray left uncovered: no spare block can be laid "
@@ -364,10 +369,7 @@ class Controller:
                 if ins.done and self.scanner is not None and self._partial(scene):
                     # nothing left to place on a partial scan: the whole table judged before giving
                     # up (a ray in a joint's hole may be a millimetre of one view's estimate)
-                    scene, verdict, _ = self._scan_whole(step, scene, refused, rep, None)
-                    verdict.step = step
-                    self.bus.publish(VERDICT, verdict)
-                    rep.final_scene, rep.final_verdict = scene, verdict
+                    scene, verdict = self._verdict_on_whole(step, scene, refused, rep)
                     if verdict.success:
                         rep.verified = True
                         self._enter(Stage.DONE, step, t0, "bridge verified (the whole table seen again)")

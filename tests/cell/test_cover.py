@@ -79,7 +79,9 @@ class ShiftedScanner:
         return scene
 
 
-def _build(shift: float):
+def _build(shift: float, scanner=None):
+    """TASK built by the scripted designer, scanned by `scanner` (ShiftedScanner) -> (report,
+    whether the twin's bridge stands)."""
     scene = make_scene(*TASK)
     a, b = Bus.pair()
     services = []
@@ -87,9 +89,10 @@ def _build(shift: float):
         twin, _ = serve_twin(a, scene, low_level="teleport")
         services += [twin, PlannerService(a, low_level="teleport"), DesignerService(a, scripted=True)]
         # the estimate's holes against the truth's: the shift puts one near a ray
-        ctl = Controller(a, scanner=ShiftedScanner(twin, shift), max_steps=12)
+        ctl = Controller(a, scanner=(scanner or ShiftedScanner)(twin, shift), max_steps=12)
         rep = ctl.run()
-        return rep, twin
+        with twin.lock:
+            return rep, verify(twin.world.read_scene()).success
     finally:
         for s in services:
             if hasattr(s, "close"):
@@ -193,20 +196,7 @@ def test_with_nothing_left_to_place_on_a_partial_scan_the_whole_table_is_judged_
         # the one view's estimate moves the joint's hole over the ray beside it
         shift = float(rays[k] - (end + start) / 2) if rays[k] - start < end - rays[k - 1] else \
             float(rays[k - 1] - (end + start) / 2)
-        a, b = Bus.pair()
-        services = []
-        try:
-            twin, _ = serve_twin(a, scene, low_level="teleport")
-            services += [twin, PlannerService(a, low_level="teleport"), DesignerService(a, scripted=True)]
-            rep = Controller(a, scanner=PartialShiftedScanner(twin, shift), max_steps=12).run()
-            with twin.lock:
-                stands = verify(twin.world.read_scene()).success
-        finally:
-            for s in services:
-                if hasattr(s, "close"):
-                    s.close()
-            a.close()
-            b.close()
+        rep, stands = _build(shift, PartialShiftedScanner)
         assert stands and rep.verified and not rep.nothing_left, rep
         assert len(rep.final_scene.meta["scan"]["views"]) == 4
     finally:
